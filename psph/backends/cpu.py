@@ -1,0 +1,197 @@
+"""CPU backend (numba, threads over particles): neighbour grid, density, EOS, rhs.
+
+Neighbour grid: cells of size H over the bounding box of all particles (owned and
+halos); each particle gets the int64 key ``ix + nx (iy + ny iz)``; particles are sorted
+by key and a particle's neighbour cells are found by binary search in the sorted keys.
+Memory is O(N) however empty the bounding box is (a ball expanding into vacuum, a few
+particles flying far away): no per-cell array exists. The three cells ix-1..ix+1 of a
+row are consecutive keys, so each particle needs 1 (1D), 3 (2D) or 9 (3D) key ranges,
+stored as ``lo, hi`` (n_owned, 3^(d-1)) and reused by the density and rhs stages.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from ..schemes import SCHEMES
+
+# Cell keys are int64; this many cells per axis still fits in 3D.
+MAX_CELLS_PER_AXIS = 2_000_000
+
+
+@njit(parallel=True, cache=True)
+def _cell_coords(x, xmin, inv_cell, ic):
+    for i in prange(x.shape[0]):
+        for a in range(x.shape[1]):
+            ic[i, a] = np.int64((x[i, a] - xmin[a]) * inv_cell)
+
+
+@njit(parallel=True, cache=True)
+def _keys(ic, nc, key):
+    dim = ic.shape[1]
+    for i in prange(ic.shape[0]):
+        k = ic[i, dim - 1]
+        for a in range(dim - 2, -1, -1):
+            k = k * nc[a] + ic[i, a]
+        key[i] = k
+
+
+@njit(parallel=True, cache=True)
+def _ranges(n_owned, ic, nc, skeys, lo, hi):
+    """Key ranges of the 3^(d-1) rows of neighbour cells of each owned particle."""
+    dim = ic.shape[1]
+    for i in prange(n_owned):
+        cx = ic[i, 0]
+        kx_lo = max(cx - 1, 0)
+        kx_hi = min(cx + 1, nc[0] - 1)
+        r = 0
+        ny = 3 if dim > 1 else 1
+        nz = 3 if dim > 2 else 1
+        for dz in range(nz):
+            for dy in range(ny):
+                lo[i, r] = 0
+                hi[i, r] = 0
+                row = np.int64(0)
+                ok = True
+                if dim > 2:
+                    cz = ic[i, 2] + dz - 1
+                    ok = ok and 0 <= cz < nc[2]
+                    row = cz
+                if dim > 1:
+                    cy = ic[i, 1] + dy - 1
+                    ok = ok and 0 <= cy < nc[1]
+                    row = row * nc[1] + cy
+                if ok:
+                    base = row * nc[0]
+                    lo[i, r] = np.searchsorted(skeys, base + kx_lo, side="left")
+                    hi[i, r] = np.searchsorted(skeys, base + kx_hi, side="right")
+                r += 1
+
+
+class Grid:
+    """Result of the neighbour stage: sorted copies of the fields the pair loops read
+    (suffix s), the sort order and each owned particle's key ranges."""
+
+    def __init__(self, order, me, lo, hi):
+        self.order, self.me, self.lo, self.hi = order, me, lo, hi
+
+    def sorted(self, field):
+        return np.ascontiguousarray(field[self.order])
+
+    def mean_neighbours(self, ps, H):
+        """Mean number of neighbours (r < H, self excluded) of owned particles; a
+        diagnostic, O(N * neighbours)."""
+        return _count_neighbours(ps.n_owned, ps.x, self.sorted(ps.x), self.lo, self.hi, H) / max(ps.n_owned, 1)
+
+
+@njit(parallel=True, cache=True)
+def _count_neighbours_each(n_owned, x, xs, lo, hi, H, out):
+    H2 = H * H
+    for i in prange(n_owned):
+        cnt = 0
+        for k in range(lo.shape[1]):
+            for j in range(lo[i, k], hi[i, k]):
+                r2 = 0.0
+                for a in range(x.shape[1]):
+                    d = x[i, a] - xs[j, a]
+                    r2 += d * d
+                if r2 < H2:
+                    cnt += 1
+        out[i] = cnt - 1
+
+
+def _count_neighbours(n_owned, x, xs, lo, hi, H):
+    out = np.zeros(n_owned, np.int64)
+    _count_neighbours_each(n_owned, x, xs, lo, hi, H, out)
+    return float(out.sum())
+
+
+def build_grid(x, n_owned, H) -> Grid:
+    n, dim = x.shape
+    if n == 0:
+        z = np.zeros((0, 3 ** (dim - 1)), np.int64)
+        return Grid(np.zeros(0, np.int64), np.zeros(0, np.int64), z, z)
+    xmin = x.min(axis=0)
+    xmax = x.max(axis=0)
+    nc = (np.floor((xmax - xmin) / H).astype(np.int64) + 1)
+    if np.any(nc > MAX_CELLS_PER_AXIS):
+        raise RuntimeError(f"particles span {int(nc.max())} cells of size H along an axis "
+                           f"(more than {MAX_CELLS_PER_AXIS}); is a particle far astray?")
+    ic = np.empty((n, dim), np.int64)
+    _cell_coords(x, xmin, 1.0 / H, ic)
+    np.minimum(ic, nc - 1, out=ic)  # x == xmax exactly can round up to nc
+    key = np.empty(n, np.int64)
+    _keys(ic, nc, key)
+    order = np.argsort(key, kind="stable")
+    skeys = key[order]
+    me = np.empty(n, np.int64)
+    me[order] = np.arange(n)
+    nr = 3 ** (dim - 1)
+    lo = np.empty((n_owned, nr), np.int64)
+    hi = np.empty((n_owned, nr), np.int64)
+    _ranges(n_owned, ic, nc, skeys, lo, hi)
+    return Grid(order, me[:n_owned], lo, hi)
+
+
+class CPUBackend:
+    """numba backend. Stage methods read and write a ParticleSet in place."""
+
+    name = "cpu"
+
+    def __init__(self, kernel, cfg):
+        self.kernel = kernel
+        self.cfg = cfg
+        self.H = cfg.H
+        self.gamma = cfg.gamma
+        self.scheme = SCHEMES[cfg.scheme]
+        self.n, self.sigma, self.qc, self.gc = kernel.packed()
+        d = kernel.dim
+        self.normw = self.sigma / self.H ** d
+        self.normf = self.sigma / self.H ** (d + 2)
+        self.w0 = kernel.w0(self.H)
+        self.grid = None
+
+    def neighbours(self, ps) -> None:
+        """Stage 'neighbours': sort all particles by cell and find the key ranges."""
+        self.grid = build_grid(ps.x, ps.n_owned, self.H)
+
+    def density(self, ps) -> None:
+        """Stage 'density': rho of owned fluid particles (frozen ones keep theirs)."""
+        g = self.grid
+        from ..schemes.common import density
+        density(ps.n_owned, ps.x, ps.kind, g.sorted(ps.x), g.sorted(ps.m), g.lo, g.hi,
+                self.H, self.n, self.qc, self.normw, ps.rho)
+
+    def eos(self, ps) -> None:
+        """Stage 'eos': ideal gas p = (gamma - 1) rho e, c = sqrt(gamma p / rho), owned
+        fluid particles."""
+        n = ps.n_owned
+        fluid = ps.kind[:n] == 0
+        rho, e = ps.rho[:n][fluid], ps.e[:n][fluid]
+        p = (self.gamma - 1.0) * rho * e
+        ps.p[:n][fluid] = p
+        with np.errstate(invalid="ignore"):
+            ps.c[:n][fluid] = np.sqrt(self.gamma * p / rho)
+
+    def rhs(self, ps) -> dict:
+        """Stage 'rhs': fill ps.dv, ps.de; return per-particle diagnostics (vsig, and
+        S for DF) as arrays over the owned particles."""
+        g, cfg, n = self.grid, self.cfg, ps.n_owned
+        if ps.dv.shape[0] != n:
+            ps.dv = np.zeros((n, ps.dim))
+            ps.de = np.zeros(n)
+        vsig = np.empty(n)
+        srt = g.sorted
+        common = (srt(ps.x), srt(ps.v), srt(ps.e), srt(ps.m), srt(ps.rho), srt(ps.p), srt(ps.c),
+                  g.lo, g.hi)
+        if cfg.scheme == "KD":
+            self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.kind, g.me, *common,
+                            self.H, self.n, self.gc, self.normf, cfg.av, cfg.alpha, cfg.beta,
+                            cfg.eps, cfg.ac, cfg.alpha_tc, ps.dv, ps.de, vsig)
+            return {"vsig": vsig}
+        S = np.empty(n)
+        self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.m, ps.kind, g.me, *common,
+                        self.H, self.n, self.qc, self.gc, self.normw, self.normf, self.w0,
+                        cfg.av, cfg.alpha, cfg.beta, cfg.eps, cfg.ac, cfg.alpha_tc,
+                        cfg.eps_df, cfg.s_floor, ps.dv, ps.de, vsig, S)
+        return {"vsig": vsig, "S": S}

@@ -1,0 +1,198 @@
+"""Run configuration: declared keys, layered values, validation.
+
+Layers, later wins: the run defaults below < the scene's defaults and own keys < a TOML
+file (``-c FILE``, flat ``key = value`` lines) < ``--set key=value`` on the command line.
+Every key is declared once, with its type, default, allowed values and meaning, and
+``python -m psph.run --list`` prints them all. The resolved config is a frozen mapping,
+written into every snapshot and into ``summary.json``.
+"""
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from collections.abc import Mapping
+from typing import Any, Callable
+
+from .kernels import KERNELS
+
+
+class ConfigError(ValueError):
+    """A bad input value; its message is one line naming the value and what is allowed."""
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    default: Any
+    help: str
+    type: type = float
+    choices: tuple | None = None
+    check: Callable[[Any], str | None] | None = None  # returns "what is allowed" if bad
+    minimum: float | None = None
+    strict_min: bool = False
+
+    def parse(self, raw):
+        """Convert a TOML value or a --set string to this key's type, then validate."""
+        v = raw
+        try:
+            if self.type is bool:
+                if isinstance(raw, str):
+                    low = raw.strip().lower()
+                    if low not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                        raise ValueError
+                    v = low in ("true", "1", "yes", "on")
+                elif not isinstance(raw, bool):
+                    raise ValueError
+            elif self.type is int:
+                if isinstance(raw, bool) or (isinstance(raw, float) and not raw.is_integer()):
+                    raise ValueError
+                v = int(raw)
+            elif self.type is float:
+                if isinstance(raw, bool):
+                    raise ValueError
+                v = float(raw)
+            else:
+                v = str(raw)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{self.name}={raw!r} is not a valid {self.type.__name__}") from None
+        if self.type is float and not math.isfinite(v):
+            raise ConfigError(f"{self.name}={raw!r} must be a finite number")
+        if self.choices is not None and v not in self.choices:
+            close = difflib.get_close_matches(str(v), [str(c) for c in self.choices], 1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ConfigError(f"{self.name}={v!r} is not allowed{hint}; allowed: "
+                              + ", ".join(map(str, self.choices)))
+        if self.minimum is not None:
+            bad = v <= self.minimum if self.strict_min else v < self.minimum
+            if bad:
+                op = ">" if self.strict_min else ">="
+                raise ConfigError(f"{self.name}={v!r} is out of range; allowed: {self.name} {op} {self.minimum:g}")
+        if self.check is not None:
+            msg = self.check(v)
+            if msg:
+                raise ConfigError(f"{self.name}={v!r} is not allowed; {msg}")
+        return v
+
+
+def positive(name, default, help, type=float):
+    return Param(name, default, help, type, minimum=0, strict_min=True)
+
+
+def nonneg(name, default, help, type=float):
+    return Param(name, default, help, type, minimum=0)
+
+
+#: keys every run has; scenes override defaults and add their own keys
+RUN_PARAMS = (
+    Param("kernel", "C4O4", "Wendland kernel CkOp", str, choices=KERNELS),
+    Param("scheme", "DF", "Euler discretisation: KD (kernel derivative) or DF (derivative free)",
+          str, choices=("KD", "DF")),
+    positive("H", 0.02, "kernel support radius (W = 0 beyond H)"),
+    nonneg("t_end", 0.2, "end time"),
+    positive("dt", 1e-4, "time step (dt_mode = fixed) or its upper bound (courant)"),
+    Param("dt_mode", "fixed", "fixed dt, or Courant-limited dt = cfl (H/2) / max vsig",
+          str, choices=("fixed", "courant")),
+    positive("cfl", 0.3, "Courant number for dt_mode = courant"),
+    Param("integrator", "leapfrog", "kick-drift-kick leapfrog (1 force evaluation per step) "
+          "or rk2 (Heun, 2 evaluations)", str, choices=("leapfrog", "rk2")),
+    Param("av", True, "artificial viscosity on/off", bool),
+    nonneg("alpha", 0.5, "AV linear coefficient"),
+    nonneg("beta", 1.0, "AV quadratic coefficient"),
+    positive("eps", 0.01, "AV softening: mu = H v.r / (r^2 + eps H^2)"),
+    Param("ac", True, "artificial conductivity on/off", bool),
+    nonneg("alpha_tc", 0.01, "artificial conductivity coefficient"),
+    nonneg("eps_df", 0.0, "DF regularisation: r^2 + eps_df H^2 in the DF denominators (0: off)"),
+    nonneg("s_floor", 0.0, "DF regularisation: S_a floored at s_floor * rho_a (0: off)"),
+    nonneg("snap_dt", 0.0, "simulation time between snapshots (0: initial and final only)"),
+    nonneg("snap_steps", 0, "steps between snapshots (0: off)", int),
+    Param("progress", True, "show a progress bar on a terminal", bool),
+)
+
+
+class Config(Mapping):
+    """Resolved, read-only configuration; keys are also attributes (``cfg.H``)."""
+
+    def __init__(self, values):
+        object.__setattr__(self, "_values", dict(values))
+
+    def __getitem__(self, key):
+        return self._values[key]
+
+    def __iter__(self):
+        return iter(self._values)
+
+    def __len__(self):
+        return len(self._values)
+
+    def __getattr__(self, name):
+        try:
+            return self._values[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def __setattr__(self, name, value):
+        raise AttributeError("Config is read-only")
+
+    def replace(self, **changes) -> "Config":
+        """A copy with some values changed (not validated: for internal use)."""
+        return Config({**self._values, **changes})
+
+
+def declared(scene_cls) -> dict[str, Param]:
+    """All keys of a run of ``scene_cls``: run keys with the scene's defaults, plus the
+    scene's own keys."""
+    params = {p.name: p for p in RUN_PARAMS}
+    for name, value in scene_cls.defaults.items():
+        if name not in params:
+            raise KeyError(f"scene default for undeclared key {name!r}")
+        params[name] = Param(**{**params[name].__dict__, "default": value})
+    for p in scene_cls.params:
+        params[p.name] = p
+    return params
+
+
+def _unknown(key, params):
+    close = difflib.get_close_matches(key, params, 1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return ConfigError(f"unknown config key {key!r}{hint}; see `python -m psph.run --list`")
+
+
+def load_toml(path) -> dict:
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
+    for k, v in data.items():
+        if isinstance(v, dict):
+            raise ConfigError(f"config file {str(path)!r}: tables ([{k}]) are not used; "
+                              "write flat `key = value` lines")
+    return data
+
+
+def parse_set(items) -> dict:
+    out = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r} is not of the form KEY=VALUE")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def resolve(scene_cls, toml_values=None, set_values=None) -> Config:
+    """Layer defaults < TOML < --set and validate every value."""
+    params = declared(scene_cls)
+    values = {name: p.default for name, p in params.items()}
+    for layer in (toml_values or {}, set_values or {}):
+        for key, raw in layer.items():
+            if key not in params:
+                raise _unknown(key, params)
+            values[key] = params[key].parse(raw)
+    cfg = Config(values)
+    scene_cls.validate(cfg)
+    return cfg

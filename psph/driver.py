@@ -1,0 +1,322 @@
+"""The time loop: step order, time step, output, stop.
+
+One evaluation of the right-hand side (the stage names are the timer names):
+
+    migrate     owned particles that left their slab go to their new rank
+    halos       halo copies of x, v, e, m, id, kind (other ranks, periodic images)
+    neighbours  cell grid sorted by key, neighbour ranges of each owned particle
+    density     rho = sum_b m_b W_ab (owned fluid particles)
+    eos         p, c from rho, e
+    halos_rho   halo copies of the scheme's HALO_FIELDS (rho, p, c)
+    rhs         dv/dt, de/dt of the scheme (KD or DF) with AV and AC
+    dt          global minimum of the Courant and force limits (dt_mode = courant)
+
+Leapfrog step (kick-drift-kick, one evaluation, velocities predicted for the AV):
+    x += dt (v + dt/2 a);  v_pred = v + dt a;  e_pred = e + dt de
+    evaluate at (x, v_pred, e_pred) -> a', de'
+    v = v_pred + dt/2 (a' - a);  e = e_pred + dt/2 (de' - de)
+which is v + dt/2 (a + a'), the KDK update. RK2 (Heun): predictor y1 = y0 + dt f(y0),
+evaluate f(y1) without migration, y = y0 + dt/2 (f(y0) + f(y1)), evaluate f(y) for the
+next step.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from .backends import make_backend
+from .io.snapshot import write_snapshot
+from .kernels import get_kernel
+from .parallel.comm import SerialComm
+from .parallel.balance import weighted_cuts
+from .parallel.domain import Domain
+from .particles import FLUID
+from .schemes import SCHEMES
+
+
+class SimulationFailure(RuntimeError):
+    """The run produced a state the equations cannot continue from."""
+
+
+class Timers:
+    def __init__(self):
+        self.total = {}
+
+    @contextmanager
+    def __call__(self, name):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.total[name] = self.total.get(name, 0.0) + time.perf_counter() - t0
+
+
+class Simulation:
+    """A run of one scene with one resolved config on one communicator."""
+
+    def __init__(self, scene, cfg, comm=None, backend="cpu", outdir=None, log=None):
+        self.scene = scene
+        self.cfg = cfg
+        self.comm = comm or SerialComm()
+        self.outdir = Path(outdir) if outdir else None
+        self.log = log or (lambda msg: None)
+        self.timers = Timers()
+        self.kernel = get_kernel(cfg.kernel, scene.dim)
+        self.scheme = SCHEMES[cfg.scheme]
+        self.backend = make_backend(backend, self.kernel, cfg)
+        lo, hi, periodic = scene.box()
+        self.domain = Domain(self.comm, scene.dim, lo, hi, periodic, cfg.H)
+        ps = scene.initial_particles()
+        self.domain.wrap(ps)
+        if self.comm.size > 1:  # every rank holds the same initial set: same cuts
+            cuts = weighted_cuts(ps.x[:, 0], np.ones(ps.n), self.comm.size)
+            if self.domain.periodic[0]:
+                cuts[0], cuts[-1] = self.domain.lo[0], self.domain.hi[0]
+            self.domain.set_cuts(cuts)
+        keep = np.flatnonzero(self.domain.rank_of(ps.x[:, 0]) == self.comm.rank)
+        ps.take_owned(keep)
+        self.ps = ps
+        self.t = 0.0
+        self.step_no = 0
+        self.snap_no = 0
+        self.dt_next = cfg.dt
+        self.n_fluid = int(self.comm.allreduce(int((ps.kind == FLUID).sum())))
+        self.n_total = int(self.comm.allreduce(ps.n_owned))
+        with self.timers("setup"):
+            self.evaluate(migrate=True)
+        self.totals0 = self.totals()
+
+    # -- one right-hand-side evaluation ----------------------------------------------
+    def evaluate(self, migrate: bool):
+        """Run the stages of one evaluation (see module doc). Returns the previous dv,
+        de of the owned particles (as they stand after migration)."""
+        ps, b, d, T = self.ps, self.backend, self.domain, self.timers
+        if migrate:
+            with T("migrate"):
+                d.migrate(ps)
+        else:
+            ps.drop_halos()
+        with T("halos"):
+            d.exchange_halos(ps)
+        with T("neighbours"):
+            b.neighbours(ps)
+        with T("density"):
+            b.density(ps)
+        with T("eos"):
+            b.eos(ps)
+        self._check_state()
+        with T("halos_rho"):
+            d.update_halos(ps, self.scheme.HALO_FIELDS)
+        n = ps.n_owned
+        old = (ps.dv[:n].copy(), ps.de[:n].copy())
+        with T("rhs"):
+            diag = b.rhs(ps)
+        self._check_rhs(diag)
+        with T("dt"):
+            self.dt_next = self._dt(diag)
+        return old
+
+    def _fail(self, bad_local, what):
+        """Collective: if any rank has a bad particle, raise with the first one's
+        description (the lowest rank that has one)."""
+        n_bad = self.comm.allreduce(int(len(bad_local)))
+        if n_bad == 0:
+            return
+        ps = self.ps
+        msg = None
+        if len(bad_local):
+            i = bad_local[0]
+            pos = ", ".join(f"{v:.6g}" for v in ps.x[i])
+            vals = what(i)
+            msg = (f"step {self.step_no} (t = {self.t:.6g}): particle id {int(ps.id[i])} at "
+                   f"x = ({pos}) has {vals}; {n_bad} particle(s) bad")
+        msgs = [m for m in self.comm.allgather(msg) if m]
+        raise SimulationFailure(msgs[0])
+
+    def _check_state(self):
+        ps, n = self.ps, self.ps.n_owned
+        rho, p = ps.rho[:n], ps.p[:n]
+        bad = np.flatnonzero(~(rho > 0) | ~(p > 0) | ~np.isfinite(rho) | ~np.isfinite(p)
+                             | ~np.isfinite(ps.e[:n]))
+        self._fail(bad, lambda i: f"rho = {rho[i]:.6g}, p = {p[i]:.6g}, e = {ps.e[i]:.6g}")
+
+    def _check_rhs(self, diag):
+        ps, n = self.ps, self.ps.n_owned
+        fluid = ps.kind[:n] == FLUID
+        ok = np.isfinite(ps.dv[:n]).all(axis=1) & np.isfinite(ps.de[:n])
+        S = diag.get("S")
+        if S is not None:
+            ok &= ~fluid | (S > 0)
+        bad = np.flatnonzero(~ok)
+        self._fail(bad, lambda i: (f"S_a = {S[i]:.6g} (rho = {ps.rho[i]:.6g}, m W(0) = "
+                                   f"{ps.m[i] * self.kernel.w0(self.cfg.H):.6g})" if S is not None
+                                   else "") + f" dv = {ps.dv[i]}, de = {ps.de[i]:.6g}")
+
+    def _dt(self, diag):
+        cfg = self.cfg
+        if cfg.dt_mode == "fixed":
+            return cfg.dt
+        n = self.ps.n_owned
+        vsig = float(diag["vsig"].max(initial=0.0))
+        amax = float(np.sqrt((self.ps.dv[:n] ** 2).sum(axis=1)).max(initial=0.0))
+        dt = cfg.dt
+        if vsig > 0:
+            dt = min(dt, cfg.cfl * 0.5 * cfg.H / vsig)
+        if amax > 0:
+            dt = min(dt, cfg.cfl * np.sqrt(0.5 * cfg.H / amax))
+        return self.comm.allreduce(dt, "min")
+
+    # -- integrators --------------------------------------------------------------------
+    def step(self, dt):
+        if self.cfg.integrator == "leapfrog":
+            self._leapfrog(dt)
+        else:
+            self._rk2(dt)
+        self.t += dt
+        self.step_no += 1
+
+    def _leapfrog(self, dt):
+        ps = self.ps
+        n = ps.n_owned
+        fl = ps.kind[:n] == FLUID
+        x, v, e, a, de = ps.x[:n], ps.v[:n], ps.e[:n], ps.dv[:n], ps.de[:n]
+        x += dt * v  # frozen particles drift with their constant velocity
+        x[fl] += 0.5 * dt * dt * a[fl]
+        v[fl] += dt * a[fl]
+        e[fl] += dt * de[fl]
+        a_old, de_old = self.evaluate(migrate=True)
+        n = ps.n_owned
+        fl = ps.kind[:n] == FLUID
+        ps.v[:n][fl] += 0.5 * dt * (ps.dv[:n][fl] - a_old[fl])
+        ps.e[:n][fl] += 0.5 * dt * (ps.de[:n][fl] - de_old[fl])
+
+    def _rk2(self, dt):
+        ps = self.ps
+        n = ps.n_owned
+        fl = ps.kind[:n] == FLUID
+        x0, v0, e0 = ps.x[:n].copy(), ps.v[:n].copy(), ps.e[:n].copy()
+        a0, de0 = ps.dv[:n].copy(), ps.de[:n].copy()
+        ps.x[:n] += dt * v0
+        ps.v[:n][fl] += dt * a0[fl]
+        ps.e[:n][fl] += dt * de0[fl]
+        self.evaluate(migrate=False)  # particles move less than H: no migration needed
+        ps.x[:n] = x0 + 0.5 * dt * (v0 + ps.v[:n])
+        ps.v[:n][fl] = v0[fl] + 0.5 * dt * (a0[fl] + ps.dv[:n][fl])
+        ps.e[:n][fl] = e0[fl] + 0.5 * dt * (de0[fl] + ps.de[:n][fl])
+        self.evaluate(migrate=True)
+
+    # -- diagnostics ----------------------------------------------------------------
+    def totals(self) -> dict:
+        """Global mass, momentum and total energy of all owned particles."""
+        ps, n = self.ps, self.ps.n_owned
+        m, v, e = ps.m[:n], ps.v[:n], ps.e[:n]
+        mass = self.comm.allreduce(float(m.sum()))
+        mom = self.comm.allreduce((m[:, None] * v).sum(axis=0))
+        energy = self.comm.allreduce(float((m * (e + 0.5 * (v * v).sum(axis=1))).sum()))
+        return {"mass": mass, "momentum": mom, "energy": energy}
+
+    def metrics(self) -> dict:
+        terms = self.scene.metric_terms(self.ps, self.t)
+        reduced = {k: self.comm.allreduce(v, op) for k, (op, v) in sorted(terms.items())}
+        out = self.scene.finish_metrics(reduced, self.t)
+        now, t0 = self.totals(), self.totals0
+        expected = getattr(self.scene, "expected_momentum_change", None)
+        dmom = now["momentum"] - t0["momentum"]
+        out["conservation"] = {
+            "mass_rel_drift": (now["mass"] - t0["mass"]) / t0["mass"],
+            "momentum_change": dmom.tolist(),
+            "energy_rel_drift": (now["energy"] - t0["energy"]) / abs(t0["energy"]),
+        }
+        if expected is not None:
+            out["conservation"]["momentum_change_expected"] = expected(self.t).tolist()
+        return out
+
+    def snapshot(self, name=None):
+        if self.outdir is None:
+            return None
+        name = name or f"snap_{self.snap_no:04d}.h5"
+        self.snap_no += 1
+        with self.timers("output"):
+            path = write_snapshot(self.outdir / name, self.ps, self.comm, {
+                "time": self.t, "step": self.step_no, "scene": self.scene.name,
+                "kernel": self.cfg.kernel, "scheme": self.cfg.scheme, "dim": self.scene.dim,
+                "config": dict(self.cfg)})
+        return path
+
+    # -- the run --------------------------------------------------------------------
+    def run(self, progress=None) -> dict:
+        """Advance to t_end, writing snapshots; returns the summary (also written to
+        OUTDIR/summary.json). A SimulationFailure writes ``snap_failed.h5`` and a
+        summary with the failure, then propagates."""
+        cfg = self.cfg
+        self.snapshot()
+        next_snap_t = cfg.snap_dt if cfg.snap_dt > 0 else np.inf
+        failure = None
+        wall0 = time.perf_counter()
+        steps0 = self.step_no
+        try:
+            while self.t < cfg.t_end * (1 - 1e-12):
+                dt = min(self.dt_next, cfg.t_end - self.t)
+                self.step(dt)
+                if progress is not None:
+                    progress(self.t, self.step_no)
+                if self.t >= next_snap_t * (1 - 1e-12) or (
+                        cfg.snap_steps and self.step_no % cfg.snap_steps == 0):
+                    if self.t < cfg.t_end * (1 - 1e-12):
+                        self.snapshot()
+                    while next_snap_t <= self.t * (1 + 1e-12):
+                        next_snap_t += cfg.snap_dt
+        except SimulationFailure as exc:
+            failure = str(exc)
+            self.ps.drop_halos()
+            self.snapshot("snap_failed.h5")
+        wall = time.perf_counter() - wall0
+        steps = self.step_no - steps0
+        if failure is None:
+            self.snapshot()
+        summary = {
+            "scene": self.scene.name, "kernel": cfg.kernel, "scheme": cfg.scheme,
+            "dim": self.scene.dim, "backend": self.backend.name, "n_ranks": self.comm.size,
+            "n_particles": self.n_total, "n_fluid": self.n_fluid,
+            "steps": steps, "t": self.t, "wall_s": wall,
+            "setup_s": self.timers.total.get("setup", 0.0),
+            "particle_updates_per_s": self.n_fluid * steps / wall if wall > 0 else None,
+            "failed": failure,
+            "metrics": self.metrics() if failure is None else None,
+            "timers_s": {k: v for k, v in self.timers.total.items()},
+            "config": dict(cfg),
+        }
+        if self.outdir is not None and self.comm.rank == 0:
+            with open(self.outdir / "summary.json", "w") as f:
+                json.dump(summary, f, indent=2, default=_json_default)
+        if failure is not None:
+            raise SimulationFailure(failure)
+        return summary
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def progress_bar(cfg, comm):
+    """A tqdm bar over simulation time on rank 0 when stderr is a terminal."""
+    if not cfg.progress or comm.rank != 0 or not sys.stderr.isatty():
+        return None, lambda: None
+    from tqdm import tqdm
+    bar = tqdm(total=cfg.t_end, unit="t", bar_format="{l_bar}{bar}| t={n:.4g}/{total:.4g} [{elapsed}<{remaining}]")
+
+    def update(t, step):
+        bar.n = min(t, cfg.t_end)
+        if step % 20 == 0:
+            bar.refresh()
+
+    return update, bar.close

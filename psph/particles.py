@@ -1,0 +1,109 @@
+"""ParticleSet: the particles of one rank as a struct of arrays.
+
+Layout contract (every stage relies on it):
+    [0, n_owned)      owned particles: this rank integrates them and writes them out
+    [n_owned, n)      halo copies (other ranks' particles and periodic images), rebuilt
+                      every step by :mod:`psph.parallel.domain`; read-only for physics
+
+Fields (names as in the equations and in the HDF5 snapshots):
+    x (n, d) position   v (n, d) velocity   m mass   e specific internal energy
+    rho density         p pressure          c sound speed
+    id  int64 global particle id, kept through migration
+    kind uint8: FLUID (integrated) or FROZEN (buffer particles: never move, keep their
+         initial rho, p, c, e; they act as a boundary)
+Owned-only results of the right-hand side live in ``dv`` (n_owned, d) and ``de``.
+
+Arrays are numpy here; a GPU backend holds the same names as device arrays.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+FLUID = 0
+FROZEN = 1
+
+#: per-particle fields and their dtype; vector fields have shape (n, d)
+FIELDS = {
+    "x": "vec", "v": "vec", "m": "f8", "e": "f8", "rho": "f8", "p": "f8", "c": "f8",
+    "id": "i8", "kind": "u1",
+}
+#: fields written to snapshots, in this order
+SNAPSHOT_FIELDS = ("x", "v", "m", "rho", "e", "p", "id", "kind")
+
+
+class ParticleSet:
+    """Struct of arrays with owned particles first and halos after (see module doc)."""
+
+    def __init__(self, dim: int, **arrays):
+        self.dim = dim
+        n = len(arrays["x"])
+        for name, kind in FIELDS.items():
+            if name in arrays:
+                a = np.ascontiguousarray(arrays[name])
+            elif name == "id":
+                a = np.arange(n, dtype=np.int64)
+            elif name == "kind":
+                a = np.zeros(n, dtype=np.uint8)
+            else:
+                a = np.zeros((n, dim) if kind == "vec" else n)
+            if kind == "vec":
+                a = a.reshape(n, dim).astype(np.float64, copy=False)
+            else:
+                a = a.astype(kind, copy=False)
+            if len(a) != n:
+                raise ValueError(f"field {name!r} has {len(a)} entries, x has {n}")
+            setattr(self, name, a)
+        self.n_owned = n
+        self.dv = np.zeros((n, dim))
+        self.de = np.zeros(n)
+
+    @property
+    def n(self) -> int:
+        return len(self.x)
+
+    @property
+    def n_halo(self) -> int:
+        return self.n - self.n_owned
+
+    def owned(self, name):
+        """View of the owned part of field ``name``."""
+        return getattr(self, name)[: self.n_owned]
+
+    def drop_halos(self) -> None:
+        """Truncate every field to the owned particles."""
+        for name in FIELDS:
+            setattr(self, name, getattr(self, name)[: self.n_owned].copy())
+
+    def append_halos(self, halo: dict) -> None:
+        """Append halo copies (a dict of field arrays, all fields present) after the
+        owned particles. Previous halos must have been dropped."""
+        assert self.n == self.n_owned, "append_halos after drop_halos only"
+        for name in FIELDS:
+            setattr(self, name, np.concatenate([getattr(self, name), halo[name]]))
+
+    def take_owned(self, keep: np.ndarray) -> dict:
+        """Keep the owned particles selected by index array ``keep`` (in that order);
+        return the others (as a dict of arrays) for migration. Halos are dropped."""
+        self.drop_halos()
+        gone = np.ones(self.n_owned, bool)
+        gone[keep] = False
+        out = {name: getattr(self, name)[gone] for name in FIELDS}
+        out["dv"], out["de"] = self.dv[gone], self.de[gone]
+        for name in FIELDS:
+            setattr(self, name, getattr(self, name)[keep])
+        self.dv, self.de = self.dv[keep], self.de[keep]
+        self.n_owned = len(self.x)
+        return out
+
+    def add_owned(self, arrays: dict) -> None:
+        """Append migrated particles to the owned part. Halos must have been dropped."""
+        assert self.n == self.n_owned
+        for name in FIELDS:
+            setattr(self, name, np.concatenate([getattr(self, name), arrays[name]]))
+        self.dv = np.concatenate([self.dv, arrays["dv"].reshape(-1, self.dim)])
+        self.de = np.concatenate([self.de, arrays["de"]])
+        self.n_owned = len(self.x)
+
+    def subset(self, idx) -> dict:
+        """All fields of particles ``idx`` as a dict of arrays (copies)."""
+        return {name: getattr(self, name)[idx] for name in FIELDS}

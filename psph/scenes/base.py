@@ -1,0 +1,98 @@
+"""What every scene provides, and the registry.
+
+A scene is everything a run needs to know about one problem: dimension, box and
+boundaries per axis, initial particles, default numerics, a reference solution and its
+error metrics. Its module docstring gives the reference, the run command and its cost.
+
+Metrics are computed from each rank's owned particles as partial sums or maxima
+(``metric_terms``), reduced over ranks by the driver, then turned into the reported
+numbers (``finish_metrics``): no scene gathers particles or knows about MPI.
+"""
+from __future__ import annotations
+
+import difflib
+
+import numpy as np
+
+from ..config import ConfigError
+
+SCENES: dict[str, type["Scene"]] = {}
+
+
+def register(cls):
+    SCENES[cls.name] = cls
+    return cls
+
+
+def get_scene(name: str) -> type["Scene"]:
+    if name not in SCENES:
+        close = difflib.get_close_matches(name, SCENES, 1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ConfigError(f"unknown scene {name!r}{hint}; allowed: {', '.join(sorted(SCENES))}")
+    return SCENES[name]
+
+
+class Scene:
+    name = ""
+    dim = 1
+    summary = ""
+    #: overrides of run-key defaults (psph.config.RUN_PARAMS)
+    defaults: dict = {}
+    #: the scene's own keys (psph.config.Param)
+    params: tuple = ()
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+
+    @classmethod
+    def validate(cls, cfg) -> None:
+        """Raise ConfigError for combinations of values the scene cannot run."""
+
+    # geometry ---------------------------------------------------------------------
+    def box(self):
+        """(lo, hi, periodic) per axis; lo/hi may be +-inf on open axes."""
+        raise NotImplementedError
+
+    # particles --------------------------------------------------------------------
+    def initial_particles(self):
+        """A ParticleSet of all particles (every rank calls this and keeps its slab).
+        Frozen particles carry their final rho, p, e, v; fluid particles carry m, x, v,
+        e (rho and p follow from the density summation and the EOS)."""
+        raise NotImplementedError
+
+    # reference and errors --------------------------------------------------------
+    def metric_terms(self, ps, t) -> dict:
+        """{name: (op, value)} over the owned particles, op in 'sum', 'min', 'max'."""
+        return {}
+
+    def finish_metrics(self, terms: dict, t) -> dict:
+        """Reported metrics from the reduced terms."""
+        return {}
+
+    def reference(self, x, t):
+        """Reference fields (rho, v, p, e) at positions x, or None."""
+        return None
+
+
+def l1_terms(prefix, vol, mask, values: dict, ref: dict) -> dict:
+    """Volume-weighted L1 partial sums sum_i (m_i / rho_i) |f_i - f_ref(x_i)| and the
+    matching volume and particle counts, for the particles selected by ``mask``."""
+    out = {f"{prefix}vol": ("sum", float(vol[mask].sum())),
+           f"{prefix}count": ("sum", int(mask.sum()))}
+    for name, f in values.items():
+        diff = np.abs(f[mask] - ref[name][mask])
+        out[f"{prefix}L1_{name}"] = ("sum", float((vol[mask] * diff).sum()))
+        out[f"{prefix}mean_{name}"] = ("sum", float(diff.sum()))
+    return out
+
+
+def finish_l1(prefix, terms, names) -> dict:
+    """L1 norms: the volume-weighted sums as they are (the grid-code convention: the
+    window's length/volume is part of the norm), and the particle mean."""
+    out = {}
+    count = max(terms[f"{prefix}count"], 1)
+    for name in names:
+        out[f"L1_{name}"] = terms[f"{prefix}L1_{name}"]
+        out[f"mean_abs_err_{name}"] = terms[f"{prefix}mean_{name}"] / count
+    out["window_volume"] = terms[f"{prefix}vol"]
+    return out

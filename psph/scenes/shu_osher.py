@@ -1,0 +1,99 @@
+"""Shu-Osher shock-entropy wave interaction (1D).
+
+Shu & Osher (1989), J. Comput. Phys. 83, 32. x in [-5, 5], gamma = 1.4, t = 1.8;
+x < -4: rho = 27/7, u = 4 sqrt(35)/9, p = 31/3; else rho = 1 + 0.2 sin 5x, u = 0, p = 1.
+Equal-mass particles placed by inverting the cumulative mass. The left state streams in
+at u = 2.63, so it extends to x = -10.2 (its left end, ``buffer`` H wide, is a frozen
+piston moving with the inflow); the right end beyond x = 5 is a frozen buffer at rest.
+
+Reference: a high-resolution 1D MUSCL-HLLC finite-volume solution made by
+``tools/fv_reference.py`` and stored in ``psph/exact/data``. Metrics over [-5, 5]:
+volume-weighted L1 of rho, v, p, e (at t = 1.8 only).
+
+Run: ``python -m psph.run shu_osher`` (about 17k particles).
+"""
+import numpy as np
+
+from ..config import Param, positive
+from ..particles import FLUID, FROZEN, ParticleSet
+from .base import Scene, finish_l1, l1_terms, register
+
+RHO_L, U_L, P_L = 27.0 / 7.0, 4.0 * np.sqrt(35.0) / 9.0, 31.0 / 3.0
+X_SHOCK, X_LEFT, X_RIGHT = -4.0, -10.2, 5.0
+T_REF = 1.8
+
+
+def density0(x):
+    return np.where(x < X_SHOCK, RHO_L, 1.0 + 0.2 * np.sin(5.0 * x))
+
+
+def cumulative_mass(x):
+    """int_{X_LEFT}^{x} rho0 dx'."""
+    left = RHO_L * (np.minimum(x, X_SHOCK) - X_LEFT)
+    xr = np.maximum(x, X_SHOCK)
+    right = (xr - X_SHOCK) - 0.04 * (np.cos(5.0 * xr) - np.cos(5.0 * X_SHOCK))
+    return left + right
+
+
+@register
+class ShuOsher(Scene):
+    name = "shu_osher"
+    dim = 1
+    summary = "Shu-Osher shock / entropy-wave interaction, 1D, finite-volume reference"
+    defaults = {"H": 0.02, "t_end": T_REF, "dt": 2e-4}
+    params = (
+        Param("n_sph", 500, "particles per unit length at unit density (m = 1 / n_sph)", int,
+              minimum=1, strict_min=True),
+        positive("gamma", 1.4, "adiabatic index (the reference is for 1.4)"),
+        positive("buffer", 2.0, "frozen buffer width at both ends, in units of H"),
+    )
+
+    def box(self):
+        return np.array([-np.inf]), np.array([np.inf]), (False,)
+
+    def initial_particles(self):
+        cfg = self.cfg
+        m = 1.0 / cfg.n_sph
+        x_end = X_RIGHT + cfg.buffer * cfg.H
+        n = int(cumulative_mass(np.array(x_end)) / m)
+        target = (np.arange(n) + 0.5) * m
+        grid = np.linspace(X_LEFT, x_end, 200_001)
+        x = np.interp(target, cumulative_mass(grid), grid)
+        for _ in range(3):  # Newton on M(x) = target; M' = rho0 > 0
+            x -= (cumulative_mass(x) - target) / density0(x)
+        rho = density0(x)
+        left = x < X_SHOCK
+        p = np.where(left, P_L, 1.0)
+        e = p / ((cfg.gamma - 1.0) * rho)
+        v = np.where(left, U_L, 0.0)
+        frozen = (x < X_LEFT + cfg.buffer * cfg.H) | (x > X_RIGHT)
+        kind = np.where(frozen, FROZEN, FLUID).astype(np.uint8)
+        c = np.sqrt(cfg.gamma * p / rho)
+        return ParticleSet(1, x=x, v=v, m=np.full(n, m), e=e, rho=rho, p=p, c=c, kind=kind)
+
+    def _ref(self):
+        if not hasattr(self, "_ref_cache"):
+            from ..exact.reference import load_reference
+            self._ref_cache = load_reference("shu_osher")
+        return self._ref_cache
+
+    def reference(self, x, t):
+        if abs(t - T_REF) > 1e-9:
+            return None
+        from ..exact.reference import interp_reference
+        return interp_reference(self._ref(), np.asarray(x))
+
+    def metric_terms(self, ps, t):
+        n = ps.n_owned
+        x = ps.x[:n, 0]
+        ref = self.reference(x, t)
+        if ref is None:
+            return {}
+        window = (ps.kind[:n] == FLUID) & (x >= -5.0) & (x <= 5.0)
+        vals = {"rho": ps.rho[:n], "v": ps.v[:n, 0], "p": ps.p[:n], "e": ps.e[:n]}
+        return l1_terms("", ps.m[:n] / ps.rho[:n], window, vals, ref)
+
+    def finish_metrics(self, terms, t):
+        if not terms:
+            return {"note": f"reference exists at t = {T_REF} only"}
+        return finish_l1("", terms, ("rho", "v", "p", "e"))

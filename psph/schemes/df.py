@@ -1,0 +1,112 @@
+"""DF: the derivative-free scheme (DESIGN.md section 1).
+
+Pressure gradient and velocity divergence use the kernel itself and differences,
+normalised by the neighbour sum without the self term, S_a = rho_a - m_a W_aa:
+
+    dv_a/dt = -d sum_{b!=a} m_b (p_a - p_b) r_ab W_ab / (S_a rho_b r^2)
+              - sum_b m_b Pi_ab grad_a W_ab
+    de_a/dt = -d (p_a / S_a) sum_{b!=a} (m_b / rho_b) (v_ab . r_ab / r^2) W_ab
+              + sum_b m_b (Pi_ab v_ab / 2 + Theta_ab r_ab / r) . grad_a W_ab
+
+The factor d makes both estimates exact for linear fields on a lattice in every
+dimension (the isotropic average of r_hat r_hat is I / d). DF conserves neither momentum
+nor energy exactly.
+
+Regularisations (both off by default): ``eps_df`` replaces r^2 by r^2 + eps_df H^2 in the
+DF denominators (W / r^2 is singular as r -> 0, which lets close pairs clump);
+``s_floor`` floors S_a at s_floor * rho_a. A pair at exactly the same position has
+r_ab = 0 and contributes nothing.
+"""
+import numpy as np
+from numba import njit, prange
+
+from .common import FROZEN, conductivity_theta, kernel_f, kernel_w, viscosity_pi
+
+NAME = "DF"
+HALO_FIELDS = ("rho", "p", "c")
+
+
+@njit(parallel=True, cache=True)
+def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
+        xs, vs, es, ms, rhos, ps, cs, lo, hi,
+        H, n, qc, gc, normw, normf, w0, use_av, alpha, beta, eps, use_ac, alpha_tc,
+        eps_df, s_floor, dv, de, vsig, S):
+    """Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
+    ``normf`` = sigma / H^(d+2), ``w0`` = W(0)."""
+    dim = x.shape[1]
+    H2 = H * H
+    inv_H = 1.0 / H
+    soft = eps_df * H2
+    for i in prange(n_owned):
+        for a in range(dim):
+            dv[i, a] = 0.0
+        de[i] = 0.0
+        vsig[i] = 0.0
+        S[i] = rho[i] - m[i] * w0
+        if kind[i] == FROZEN:
+            continue
+        Sa = S[i]
+        if s_floor > 0.0 and Sa < s_floor * rho[i]:
+            Sa = s_floor * rho[i]
+            S[i] = Sa
+        g0 = 0.0   # sum m_b (p_a - p_b) r_ab W / (rho_b r^2)
+        g1 = 0.0
+        g2 = 0.0
+        a0 = 0.0   # AV: -sum m_b Pi grad W
+        a1 = 0.0
+        a2 = 0.0
+        div = 0.0  # sum (m_b / rho_b) (v_ab . r_ab / r^2) W
+        heat = 0.0
+        vmax = c[i]
+        for k in range(lo.shape[1]):
+            for j in range(lo[i, k], hi[i, k]):
+                if j == me[i]:
+                    continue
+                dx0 = x[i, 0] - xs[j, 0]
+                r2 = dx0 * dx0
+                vr = dx0 * (v[i, 0] - vs[j, 0])
+                dx1 = 0.0
+                dx2 = 0.0
+                if dim > 1:
+                    dx1 = x[i, 1] - xs[j, 1]
+                    r2 += dx1 * dx1
+                    vr += dx1 * (v[i, 1] - vs[j, 1])
+                if dim > 2:
+                    dx2 = x[i, 2] - xs[j, 2]
+                    r2 += dx2 * dx2
+                    vr += dx2 * (v[i, 2] - vs[j, 2])
+                if r2 >= H2 or r2 == 0.0:
+                    continue
+                r = np.sqrt(r2)
+                q = r * inv_H
+                wr = kernel_w(q, n, qc) * normw / (rhos[j] * (r2 + soft))
+                gp = ms[j] * (p[i] - ps[j]) * wr
+                g0 += gp * dx0
+                g1 += gp * dx1
+                g2 += gp * dx2
+                div += ms[j] * vr * wr
+                if use_av or use_ac:
+                    f = kernel_f(q, n, gc) * normf
+                    rhobar = 0.5 * (rho[i] + rhos[j])
+                    h = 0.0
+                    if use_av:
+                        pi_ab = viscosity_pi(vr, r2, H, eps, alpha, beta, 0.5 * (c[i] + cs[j]), rhobar)
+                        coef = ms[j] * pi_ab * f
+                        a0 -= coef * dx0
+                        a1 -= coef * dx1
+                        a2 -= coef * dx2
+                        h += 0.5 * pi_ab * vr * f
+                    if use_ac:
+                        h += conductivity_theta(alpha_tc, p[i], ps[j], e[i], es[j], rhobar) * f * r
+                    heat += ms[j] * h
+                w = c[i] + cs[j] - 3.0 * min(0.0, vr / r)
+                if w > vmax:
+                    vmax = w
+        fac = dim / Sa
+        dv[i, 0] = -fac * g0 + a0
+        if dim > 1:
+            dv[i, 1] = -fac * g1 + a1
+        if dim > 2:
+            dv[i, 2] = -fac * g2 + a2
+        de[i] = -fac * p[i] * div + heat
+        vsig[i] = vmax

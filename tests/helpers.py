@@ -1,0 +1,47 @@
+"""Shared helpers for the tests: configs and one right-hand-side evaluation on a
+hand-built particle set."""
+import numpy as np
+
+from psph.backends.cpu import CPUBackend
+from psph.config import RUN_PARAMS, Config
+from psph.kernels import get_kernel
+from psph.parallel.comm import SerialComm
+from psph.parallel.domain import Domain
+from psph.particles import ParticleSet
+
+
+def make_cfg(**over):
+    values = {p.name: p.default for p in RUN_PARAMS}
+    values["gamma"] = 1.4
+    values.update(over)
+    return Config(values)
+
+
+def lattice(dim, n_per_axis, dx, jitter=0.0, seed=0):
+    axes = [np.arange(n_per_axis) * dx + 0.5 * dx] * dim
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
+    if jitter:
+        x = x + np.random.default_rng(seed).uniform(-jitter, jitter, x.shape) * dx
+    return x
+
+
+def evaluate(ps, cfg, box=None, periodic=None, density=True):
+    """Halos, neighbours, (density), eos, rhs on ``ps``; returns the rhs diagnostics.
+    ``box`` = (lo, hi) arrays for periodic axes; open axes need none."""
+    dim = ps.dim
+    kernel = get_kernel(cfg.kernel, dim)
+    backend = CPUBackend(kernel, cfg)
+    periodic = periodic or (False,) * dim
+    lo, hi = box if box is not None else (np.full(dim, -np.inf), np.full(dim, np.inf))
+    dom = Domain(SerialComm(), dim, lo, hi, periodic, cfg.H)
+    dom.exchange_halos(ps)
+    backend.neighbours(ps)
+    if density:
+        backend.density(ps)
+        backend.eos(ps)
+    else:
+        n = ps.n_owned
+        ps.p[:n] = (cfg.gamma - 1) * ps.rho[:n] * ps.e[:n]
+        ps.c[:n] = np.sqrt(cfg.gamma * ps.p[:n] / ps.rho[:n])
+    dom.update_halos(ps, ("rho", "p", "c"))
+    return backend.rhs(ps), backend
