@@ -33,7 +33,7 @@ from .backends import make_backend
 from .io.snapshot import write_snapshot
 from .kernels import get_kernel
 from .parallel.comm import SerialComm
-from .parallel.balance import weighted_cuts
+from .parallel.balance import global_cuts, imbalance, weighted_cuts
 from .parallel.domain import Domain
 from .particles import FLUID
 from .schemes import SCHEMES
@@ -85,6 +85,7 @@ class Simulation:
         self.step_no = 0
         self.snap_no = 0
         self.dt_next = cfg.dt
+        self.balance_log = []
         self.n_fluid = int(self.comm.allreduce(int((ps.kind == FLUID).sum())))
         self.n_total = int(self.comm.allreduce(ps.n_owned))
         with self.timers("setup"):
@@ -179,6 +180,27 @@ class Simulation:
             self._rk2(dt)
         self.t += dt
         self.step_no += 1
+        every = self.cfg.rebalance_every
+        if self.comm.size > 1 and every and self.step_no % every == 0:
+            with self.timers("balance"):
+                self.rebalance()
+
+    def rebalance(self, force=False) -> None:
+        """New slab cuts from the weighted quantiles of x over all ranks (weight: the
+        particle's neighbour-range work is not yet measured, so 1 per particle) when the
+        particle-count imbalance max/mean exceeds rebalance_threshold. The particles move
+        at the next migration. Logged in ``self.balance_log``."""
+        ps = self.ps
+        before = imbalance(self.comm, ps.n_owned)
+        moved = force or before >= self.cfg.rebalance_threshold
+        if moved:
+            n = ps.n_owned
+            cuts = global_cuts(self.comm, ps.x[:n, 0], np.ones(n), self.comm.size)
+            if self.domain.periodic[0]:
+                cuts[0], cuts[-1] = self.domain.lo[0], self.domain.hi[0]
+            self.domain.set_cuts(cuts)
+        self.balance_log.append({"step": self.step_no, "t": self.t, "imbalance": before,
+                                 "rebalanced": bool(moved)})
 
     def _leapfrog(self, dt):
         ps = self.ps
@@ -289,6 +311,7 @@ class Simulation:
             "failed": failure,
             "metrics": self.metrics() if failure is None else None,
             "timers_s": {k: v for k, v in self.timers.total.items()},
+            "balance_log": self.balance_log,
             "config": dict(cfg),
         }
         if self.outdir is not None and self.comm.rank == 0:

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Set up psph in ./.venv on a Debian machine with Python >= 3.11.
+#   bash scripts/setup.sh            the package and its runtime dependencies (CPU)
+#   PSPH_EXTRAS=test,mpi bash scripts/setup.sh   plus test tools and MPI (Open MPI)
+# Idempotent: a second run only checks.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+SUDO=""
+[ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null && SUDO=sudo
+
+apt_install() {  # apt_install PKG... : install Debian packages that are missing
+    local missing=()
+    for p in "$@"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+    [ ${#missing[@]} -eq 0 ] && return 0
+    echo "setup: installing Debian packages: ${missing[*]}"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
+}
+
+if [ ! -x .venv/bin/python ]; then
+    if ! "$PY" -m venv .venv 2>/dev/null; then
+        rm -rf .venv
+        apt_install python3-venv
+        "$PY" -m venv .venv
+    fi
+fi
+.venv/bin/python -m pip install -q --upgrade pip >/dev/null
+
+extras=${PSPH_EXTRAS:-}
+if [[ ",$extras," == *",mpi,"* ]]; then
+    # MPI from Debian; the PyPI mpi4py wheel loads Debian's libmpi.so.40 (Open MPI).
+    command -v mpiexec >/dev/null || apt_install openmpi-bin libopenmpi-dev
+fi
+spec="."
+[ -n "$extras" ] && spec=".[$extras]"
+.venv/bin/python -m pip install -q -e "$spec"
+echo "setup: psph installed in .venv ($(.venv/bin/python --version))"

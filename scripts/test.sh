@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Run the whole test suite: serial tests, then the MPI tests on 2 ranks.
+# Sets everything up first (scripts/setup.sh with the test and mpi extras).
+# Fails if any tier fails or collects no tests (pytest exit code 5).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+PSPH_EXTRAS=test,mpi bash scripts/setup.sh || exit 1
+PY=.venv/bin/python
+export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}
+status=0
+
+echo "== serial tests"
+$PY -m pytest -q --color=no -p no:cacheprovider tests
+rc=$?; [ $rc -ne 0 ] && { echo "serial tests failed (pytest exit $rc)"; status=1; }
+
+echo "== MPI tests, 2 ranks"
+export OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1
+export OMPI_MCA_rmaps_base_oversubscribe=1 NUMBA_NUM_THREADS=1
+# Each rank runs pytest; rank 0's report is kept, the others go to a log.
+timeout -k 10 1200 mpiexec -n 2 bash -c '
+  if [ "${OMPI_COMM_WORLD_RANK:-0}" = 0 ]; then
+    exec '"$PY"' -m pytest -q --color=no -p no:cacheprovider --with-mpi -m mpi tests
+  else
+    exec '"$PY"' -m pytest -q --color=no -p no:cacheprovider --with-mpi -m mpi tests > mpi_rank1.log 2>&1
+  fi'
+rc=$?; [ $rc -ne 0 ] && { echo "MPI tests failed (exit $rc; rank 1 log: mpi_rank1.log)"; status=1; }
+
+[ $status -eq 0 ] && echo "all test tiers passed"
+exit $status

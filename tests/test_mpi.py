@@ -1,0 +1,115 @@
+"""MPI tests (2 ranks): hand-built halo and migration cases with literal expected
+results, and whole runs on 2 ranks against 1 rank, particles matched by id.
+
+Run: ``mpiexec -n 2 python -m pytest --with-mpi -m mpi tests``. Plain ``pytest`` skips
+them without importing mpi4py."""
+import numpy as np
+import pytest
+
+from psph.particles import ParticleSet
+
+pytestmark = pytest.mark.mpi(min_size=2)
+
+
+@pytest.fixture
+def comm():
+    from psph.parallel.comm import MPIComm
+    c = MPIComm()
+    if c.size != 2:
+        pytest.skip("written for exactly 2 ranks")
+    return c
+
+
+def test_collectives(comm):
+    assert comm.allreduce(comm.rank + 1) == 3
+    assert comm.allreduce(comm.rank + 1.0, "min") == 1.0
+    np.testing.assert_array_equal(comm.allreduce(np.array([comm.rank, 1.0])), [1.0, 2.0])
+    assert comm.exscan(5) == (0 if comm.rank == 0 else 5)
+    got = comm.alltoallv([np.full((r + 1, 2), 10 * comm.rank + r, float) for r in range(2)])
+    # from rank s to me: (me + 1) rows of 10 s + me
+    for s in range(2):
+        assert got[s].shape == (comm.rank + 1, 2)
+        assert (got[s] == 10 * s + comm.rank).all()
+
+
+def test_migration_keeps_ids(comm):
+    from psph.parallel.domain import Domain
+    dom = Domain(comm, 1, [0.0], [1.0], (False,), 0.1, cuts=[-np.inf, 0.5, np.inf])
+    # rank 0 holds ids 0..3 at x = 0.1, 0.6, 0.7, 0.2; rank 1 holds ids 10, 11 at 0.9, 0.3
+    if comm.rank == 0:
+        ps = ParticleSet(1, x=[0.1, 0.6, 0.7, 0.2], id=[0, 1, 2, 3], e=[1.0, 2.0, 3.0, 4.0])
+    else:
+        ps = ParticleSet(1, x=[0.9, 0.3], id=[10, 11], e=[5.0, 6.0])
+    sent = dom.migrate(ps)
+    assert sent == (2 if comm.rank == 0 else 1)
+    if comm.rank == 0:
+        assert ps.id.tolist() == [0, 3, 11] and ps.e.tolist() == [1.0, 4.0, 6.0]
+    else:
+        assert ps.id.tolist() == [10, 1, 2] and ps.x[:, 0].tolist() == [0.9, 0.6, 0.7]
+
+
+def test_halos_across_the_cut_and_periodic_faces(comm):
+    from psph.parallel.domain import Domain
+    H = 0.1
+    dom = Domain(comm, 1, [0.0], [1.0], (True,), H)   # cuts 0, 0.5, 1
+    xs = {0: [0.05, 0.3, 0.45], 1: [0.55, 0.8, 0.97]}[comm.rank]
+    ps = ParticleSet(1, x=xs, id=np.array(xs) * 100)
+    dom.exchange_halos(ps)
+    halo = sorted(np.round(ps.x[ps.n_owned:, 0], 12).tolist())
+    if comm.rank == 0:   # slab [0, 0.5): needs x in [-0.1, 0.6) -> 0.55, and 0.97 - 1
+        assert halo == [-0.03, 0.55]
+    else:                # slab [0.5, 1): needs [0.4, 1.1) -> 0.45, and 0.05 + 1
+        assert halo == [0.45, 1.05]
+    # update_halos moves new values along the same plan
+    ps.e[: ps.n_owned] = ps.id[: ps.n_owned] + 0.5
+    dom.update_halos(ps, ("e",))
+    np.testing.assert_allclose(ps.e[ps.n_owned:], ps.id[ps.n_owned:] + 0.5)
+
+
+def test_thin_slab_sends_several_ranks_away(comm):
+    from psph.parallel.domain import Domain
+    H = 0.3
+    dom = Domain(comm, 1, [0.0], [1.0], (False,), H, cuts=[-np.inf, 0.1, np.inf])
+    xs = {0: [0.0, 0.05], 1: [0.2, 0.5]}[comm.rank]
+    ps = ParticleSet(1, x=xs)
+    dom.exchange_halos(ps)
+    halo = sorted(ps.x[ps.n_owned:, 0].tolist())
+    assert halo == ([0.2] if comm.rank == 0 else [0.0, 0.05])
+
+
+def run_scene(name, comm, sets):
+    from psph.config import resolve
+    from psph.driver import Simulation
+    from psph.scenes import get_scene
+    cls = get_scene(name)
+    cfg = resolve(cls, {}, {"progress": "false", **sets})
+    sim = Simulation(cls(cfg), cfg, comm=comm)
+    summary = sim.run()
+    n = sim.ps.n_owned
+    fields = {k: getattr(sim.ps, k)[:n].copy() for k in ("id", "x", "v", "rho", "e", "p")}
+    return sim, summary, fields
+
+
+def gather_by_id(comm, fields):
+    parts = comm.allgather(fields)
+    out = {k: np.concatenate([p[k] for p in parts]) for k in fields}
+    order = np.argsort(out["id"])
+    return {k: v[order] for k, v in out.items()}
+
+
+@pytest.mark.parametrize("scheme", ["KD", "DF"])
+def test_sod_two_ranks_equals_one(comm, scheme):
+    from psph.parallel.comm import SerialComm
+    sets = {"t_end": "0.01", "scheme": scheme, "rebalance_every": "7",
+            "rebalance_threshold": "1.0"}
+    sim, summary, par = run_scene("sod", comm, sets)
+    _, _, ser = run_scene("sod", SerialComm(), sets)
+    par = gather_by_id(comm, par)
+    ser = {k: v[np.argsort(ser["id"])] for k, v in ser.items()}
+    np.testing.assert_array_equal(par["id"], ser["id"])
+    for k in ("x", "v", "rho", "e", "p"):
+        scale = np.abs(ser[k]).max()
+        np.testing.assert_allclose(par[k], ser[k], rtol=0, atol=1e-12 * scale, err_msg=k)
+    assert any(b["rebalanced"] for b in summary["balance_log"])
+
+
