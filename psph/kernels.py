@@ -157,13 +157,8 @@ class Kernel:
         return self.sigma * self.q_coef[0] / H ** self.dim
 
     def packed(self):
-        """(n, sigma, Q coefficients, G coefficients) padded to fixed length 8, for the
-        compiled backends."""
-        qc = np.zeros(8)
-        gc = np.zeros(8)
-        qc[: len(self.q_coef)] = self.q_coef
-        gc[: len(self.g_coef)] = self.g_coef
-        return self.n, self.sigma, qc, gc
+        """(n, sigma, Q coefficients, G coefficients) for the compiled backends."""
+        return self.n, self.sigma, self.q_coef.copy(), self.g_coef.copy()
 
 
 @lru_cache(maxsize=None)

@@ -5,6 +5,10 @@ Kernel evaluation in the stable form of :mod:`psph.kernels`:
     dW/dr / r = sigma (1 - q)^(n-1) G(q) / H^(d+2)     (grad_a W_ab = that * r_ab)
 The loops multiply by sigma / H^d (or / H^(d+2)) once per particle, not per pair.
 
+numba's on-disk cache (cache=True) keys a function on its own file only: after editing
+this file, delete the cached kd/df entries (``find psph -name '*.nb[ic]' -delete``) or
+they keep the old inlined pair functions.
+
 Neighbours come as ranges ``lo[i, k] <= j < hi[i, k]`` into the arrays sorted by cell
 (suffix ``s``: ``xs``, ``ms``, ...); ``me[i]`` is particle i's own sorted index.
 """
@@ -16,9 +20,10 @@ FROZEN = 1  # psph.particles.FROZEN; numba needs it as a global constant here
 
 @njit(cache=True, inline="always")
 def kernel_w(q, n, qc):
-    """sigma^-1 H^d W: (1 - q)^n Q(q) with Q given by 8 coefficients."""
-    poly = qc[7]
-    for k in range(6, -1, -1):
+    """sigma^-1 H^d W: (1 - q)^n Q(q), Q's coefficients lowest power first."""
+    m = qc.shape[0]
+    poly = qc[m - 1]
+    for k in range(m - 2, -1, -1):
         poly = poly * q + qc[k]
     t = 1.0 - q
     tn = 1.0
@@ -30,8 +35,9 @@ def kernel_w(q, n, qc):
 @njit(cache=True, inline="always")
 def kernel_f(q, n, gc):
     """sigma^-1 H^(d+2) dW/dr / r: (1 - q)^(n-1) G(q)."""
-    poly = gc[7]
-    for k in range(6, -1, -1):
+    m = gc.shape[0]
+    poly = gc[m - 1]
+    for k in range(m - 2, -1, -1):
         poly = poly * q + gc[k]
     t = 1.0 - q
     tn = 1.0
