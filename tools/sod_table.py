@@ -36,6 +36,16 @@ def run_one(scene_name, kernel, scheme, sets):
             "energy_rel_drift": m["conservation"]["energy_rel_drift"]}
 
 
+def short_failure(status):
+    """'failed: step N (t = T): particle ... has VALUES; ...' -> 'fails t = T: VALUES'."""
+    import re
+    m = re.match(r"failed: step (\d+) \(t = ([^)]*)\): .* has (.*?)(?: dv = .*)?; \d+ particle", status)
+    if not m:
+        return status[:80]
+    what = m.group(3).split(" (")[0].split(", e =")[0]
+    return f"fails at step {m.group(1)}, t = {m.group(2)}: {what}"
+
+
 def fmt(v, spec=".2e"):
     return "" if v is None else format(v, spec)
 
@@ -61,7 +71,7 @@ def main(argv=None):
             "| energy drift | status |\n|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
-        st = "ok" if r["status"] == "ok" else r["status"].replace("failed: ", "failed at ")[:90]
+        st = "ok" if r["status"] == "ok" else short_failure(r["status"])
         lines.append(f"| {r['scheme']} | {r['kernel']} | {fmt(r.get('L1_rho'))} | {fmt(r.get('L1_v'))} "
                      f"| {fmt(r.get('L1_p'))} | {fmt(r.get('L1_e'))} | {fmt(r.get('contact_p_overshoot'), '.3f')} "
                      f"| {fmt(r.get('post_shock_dv_max_rel'), '.3f')} | {fmt(r.get('energy_rel_drift'))} | {st} |")

@@ -1,0 +1,27 @@
+#!/bin/bash
+# psph on one node with 4 GPUs: one MPI rank per GPU, each rank picks its GPU by
+# node-local rank. Runs the gas-sphere free expansion (3D) with 16M particles to t = 1;
+# roughly 10-20 minutes on 4 H100s (scale the time with n_particles).
+# Change the scene or its parameters in SCENE / ARGS below (`python -m psph.run --list`).
+# Before the time limit SLURM sends SIGUSR1 (--signal); psph then writes a restart
+# snapshot at the end of the current step and exits 0; resubmit with
+#   RESTART=out/sphere_16M/snap_restart.h5 sbatch jobs/gpu_node.sbatch
+#SBATCH --job-name=psph-gpu
+#SBATCH --nodes=1
+#SBATCH --ntasks-per-node=4
+#SBATCH --gpus-per-task=1
+#SBATCH --cpus-per-task=4
+#SBATCH --time=01:00:00
+#SBATCH --signal=USR1@300
+#SBATCH --output=psph-gpu-%j.out
+set -euo pipefail
+SCENE=${SCENE:-sphere}
+ARGS=${ARGS:-"--set n_particles=16000000 --set kernel=C6O4 --set scheme=DF"}
+OUT=${OUT:-out/${SCENE}_${SLURM_JOB_ID}}
+PY=${PY:-python}
+export NUMBA_NUM_THREADS=${SLURM_CPUS_PER_TASK:-1}
+if [ -n "${RESTART:-}" ]; then
+    srun $PY -m psph.run --restart "$RESTART" -o "$OUT" --backend gpu
+else
+    srun $PY -m psph.run "$SCENE" $ARGS -o "$OUT" --backend gpu
+fi

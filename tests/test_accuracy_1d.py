@@ -1,0 +1,46 @@
+"""Accuracy of the 1D scenes pinned as numbers (default Sod setup, t = 0.2, 0 < x < 1).
+
+Tolerances are the foundation issue's acceptance bounds; the measured values (CPU,
+`python tools/sod_table.py`) are KD C4O2 5.9e-3, KD C4O4 4.2e-3, DF C4O4 5.1e-3 and a
+DF C4O4 contact overshoot of 1.012 (KD C4O4: about 1.10)."""
+import pytest
+
+from psph.config import resolve
+from psph.driver import Simulation
+from psph.scenes import get_scene
+
+
+def run(scene, **sets):
+    cls = get_scene(scene)
+    cfg = resolve(cls, {}, {"progress": "false", **{k: str(v) for k, v in sets.items()}})
+    return Simulation(cls(cfg), cfg).run()
+
+
+@pytest.mark.parametrize("scheme,kernel,l1_max", [
+    ("KD", "C4O2", 7e-3),
+    ("KD", "C4O4", 5e-3),
+    ("DF", "C4O4", 6e-3),
+])
+def test_sod_l1_rho(scheme, kernel, l1_max):
+    s = run("sod", scheme=scheme, kernel=kernel)
+    m = s["metrics"]
+    assert s["failed"] is None and abs(s["t"] - 0.2) < 1e-12
+    assert m["L1_rho"] <= l1_max, m["L1_rho"]
+    # the other fields must be of the same quality (2-4x rho's error in these units)
+    assert m["L1_p"] <= 2 * l1_max and m["L1_v"] <= 4 * l1_max
+    if (scheme, kernel) == ("DF", "C4O4"):
+        assert m["contact_p_overshoot"] <= 1.03
+    if (scheme, kernel) == ("KD", "C4O4"):
+        # the KD blip at the contact, reported by the method near 10 %
+        assert 1.03 < m["contact_p_overshoot"] < 1.2
+    if scheme == "KD":  # exact conservation up to the known boundary push
+        c = m["conservation"]
+        assert abs(c["energy_rel_drift"]) < 1e-3
+        assert c["momentum_change"][0] == pytest.approx(c["momentum_change_expected"][0], rel=0.02)
+
+
+def test_sod_converges_with_resolution():
+    """Halving H and the spacing together reduces L1(rho) (KD C4O4)."""
+    coarse = run("sod", scheme="KD", kernel="C4O4", n_sph=1000, H=0.04, dt=2e-4)
+    fine = run("sod", scheme="KD", kernel="C4O4")
+    assert fine["metrics"]["L1_rho"] < 0.75 * coarse["metrics"]["L1_rho"]
