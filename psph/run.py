@@ -112,10 +112,12 @@ def main(argv=None) -> int:
     scene = scene_cls(cfg)
     try:
         sim = Simulation(scene, cfg, comm=comm, backend=args.backend)
+    except SimulationFailure as exc:
+        if comm.rank == 0:
+            print(f"psph: the initial state is not valid: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     except (ValueError, RuntimeError) as exc:  # e.g. no GPU, box shorter than 2 H
         return err(str(exc))
-    except SimulationFailure as exc:
-        return err(f"the initial state is not valid: {exc}")
     if comm.rank == 0:
         outdir.mkdir(parents=True, exist_ok=True)
     comm.barrier()
