@@ -104,6 +104,9 @@ RUN_PARAMS = (
     Param("ac", True, "artificial conductivity on/off", bool),
     nonneg("alpha_tc", 0.01, "artificial conductivity coefficient"),
     nonneg("eps_df", 0.0, "DF regularisation: r^2 + eps_df H^2 in the DF denominators (0: off)"),
+    Param("df_norm", "S", "DF normalisation: S (S_a = rho_a - m_a W_aa, the method's) or moment "
+          "(rho_a sum m_b/rho_b W r^2/(r^2 + eps_df H^2): exact for linear fields with eps_df)",
+          str, choices=("S", "moment")),
     nonneg("s_floor", 0.0, "DF regularisation: S_a floored at s_floor * rho_a (0: off)"),
     nonneg("snap_dt", 0.0, "simulation time between snapshots (0: initial and final only)"),
     nonneg("snap_steps", 0, "steps between snapshots (0: off)", int),

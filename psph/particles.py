@@ -31,6 +31,19 @@ FIELDS = {
 SNAPSHOT_FIELDS = ("x", "v", "m", "rho", "e", "p", "id", "kind")
 
 
+def array_module(a):
+    """numpy, or cupy for a cupy array (cupy is imported only if such an array exists)."""
+    if type(a).__module__.startswith("cupy"):
+        import cupy
+        return cupy
+    return np
+
+
+def to_host(a):
+    """A numpy copy (or the array itself) of a numpy or cupy array."""
+    return a.get() if hasattr(a, "get") and not isinstance(a, np.ndarray) else np.asarray(a)
+
+
 class ParticleSet:
     """Struct of arrays with owned particles first and halos after (see module doc)."""
 
@@ -58,6 +71,23 @@ class ParticleSet:
         self.de = np.zeros(n)
 
     @property
+    def xp(self):
+        return array_module(self.x)
+
+    def to(self, xp) -> None:
+        """Move every array to numpy or cupy (``xp``) in place."""
+        conv = to_host if xp is np else xp.asarray
+        for name in list(FIELDS) + ["dv", "de"]:
+            setattr(self, name, conv(getattr(self, name)))
+
+    def host_copy(self) -> "ParticleSet":
+        """A numpy ParticleSet of the owned particles (for diagnostics and output)."""
+        n = self.n_owned
+        out = ParticleSet(self.dim, **{k: to_host(getattr(self, k)[:n]) for k in FIELDS})
+        out.dv, out.de = to_host(self.dv[:n]), to_host(self.de[:n])
+        return out
+
+    @property
     def n(self) -> int:
         return len(self.x)
 
@@ -78,14 +108,15 @@ class ParticleSet:
         """Append halo copies (a dict of field arrays, all fields present) after the
         owned particles. Previous halos must have been dropped."""
         assert self.n == self.n_owned, "append_halos after drop_halos only"
+        xp = self.xp
         for name in FIELDS:
-            setattr(self, name, np.concatenate([getattr(self, name), halo[name]]))
+            setattr(self, name, xp.concatenate([getattr(self, name), halo[name]]))
 
     def take_owned(self, keep: np.ndarray) -> dict:
         """Keep the owned particles selected by index array ``keep`` (in that order);
         return the others (as a dict of arrays) for migration. Halos are dropped."""
         self.drop_halos()
-        gone = np.ones(self.n_owned, bool)
+        gone = self.xp.ones(self.n_owned, bool)
         gone[keep] = False
         out = {name: getattr(self, name)[gone] for name in FIELDS}
         out["dv"], out["de"] = self.dv[gone], self.de[gone]
@@ -98,10 +129,11 @@ class ParticleSet:
     def add_owned(self, arrays: dict) -> None:
         """Append migrated particles to the owned part. Halos must have been dropped."""
         assert self.n == self.n_owned
+        xp = self.xp
         for name in FIELDS:
-            setattr(self, name, np.concatenate([getattr(self, name), arrays[name]]))
-        self.dv = np.concatenate([self.dv, arrays["dv"].reshape(-1, self.dim)])
-        self.de = np.concatenate([self.de, arrays["de"]])
+            setattr(self, name, xp.concatenate([getattr(self, name), arrays[name]]))
+        self.dv = xp.concatenate([self.dv, arrays["dv"].reshape(-1, self.dim)])
+        self.de = xp.concatenate([self.de, arrays["de"]])
         self.n_owned = len(self.x)
 
     def subset(self, idx) -> dict:

@@ -25,5 +25,14 @@ timeout -k 10 1200 mpiexec -n 2 bash -c '
   fi'
 rc=$?; [ $rc -ne 0 ] && { echo "MPI tests failed (exit $rc; rank 1 log: mpi_rank1.log)"; status=1; }
 
+echo "== MPI tests, 3 ranks: runs equal to one rank"
+timeout -k 10 900 mpiexec -n 3 bash -c '
+  if [ "${OMPI_COMM_WORLD_RANK:-0}" = 0 ]; then
+    exec '"$PY"' -m pytest -q --color=no -p no:cacheprovider --with-mpi -m mpi -k ranks_equal tests
+  else
+    exec '"$PY"' -m pytest -q --color=no -p no:cacheprovider --with-mpi -m mpi -k ranks_equal tests > mpi_rank$OMPI_COMM_WORLD_RANK.log 2>&1
+  fi'
+rc=$?; [ $rc -ne 0 ] && { echo "3-rank MPI tests failed (exit $rc)"; status=1; }
+
 [ $status -eq 0 ] && echo "all test tiers passed"
 exit $status

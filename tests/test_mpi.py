@@ -14,13 +14,18 @@ pytestmark = pytest.mark.mpi(min_size=2)
 @pytest.fixture
 def comm():
     from psph.parallel.comm import MPIComm
-    c = MPIComm()
-    if c.size != 2:
-        pytest.skip("written for exactly 2 ranks")
-    return c
+    return MPIComm()
 
 
-def test_collectives(comm):
+@pytest.fixture
+def comm2(comm):
+    if comm.size != 2:
+        pytest.skip("hand-built case written for exactly 2 ranks")
+    return comm
+
+
+def test_collectives(comm2):
+    comm = comm2
     assert comm.allreduce(comm.rank + 1) == 3
     assert comm.allreduce(comm.rank + 1.0, "min") == 1.0
     np.testing.assert_array_equal(comm.allreduce(np.array([comm.rank, 1.0])), [1.0, 2.0])
@@ -32,7 +37,8 @@ def test_collectives(comm):
         assert (got[s] == 10 * s + comm.rank).all()
 
 
-def test_migration_keeps_ids(comm):
+def test_migration_keeps_ids(comm2):
+    comm = comm2
     from psph.parallel.domain import Domain
     dom = Domain(comm, 1, [0.0], [1.0], (False,), 0.1, cuts=[-np.inf, 0.5, np.inf])
     # rank 0 holds ids 0..3 at x = 0.1, 0.6, 0.7, 0.2; rank 1 holds ids 10, 11 at 0.9, 0.3
@@ -48,7 +54,8 @@ def test_migration_keeps_ids(comm):
         assert ps.id.tolist() == [10, 1, 2] and ps.x[:, 0].tolist() == [0.9, 0.6, 0.7]
 
 
-def test_halos_across_the_cut_and_periodic_faces(comm):
+def test_halos_across_the_cut_and_periodic_faces(comm2):
+    comm = comm2
     from psph.parallel.domain import Domain
     H = 0.1
     dom = Domain(comm, 1, [0.0], [1.0], (True,), H)   # cuts 0, 0.5, 1
@@ -66,7 +73,8 @@ def test_halos_across_the_cut_and_periodic_faces(comm):
     np.testing.assert_allclose(ps.e[ps.n_owned:], ps.id[ps.n_owned:] + 0.5)
 
 
-def test_thin_slab_sends_several_ranks_away(comm):
+def test_thin_slab_sends_several_ranks_away(comm2):
+    comm = comm2
     from psph.parallel.domain import Domain
     H = 0.3
     dom = Domain(comm, 1, [0.0], [1.0], (False,), H, cuts=[-np.inf, 0.1, np.inf])
@@ -98,7 +106,9 @@ def gather_by_id(comm, fields):
 
 
 @pytest.mark.parametrize("scheme", ["KD", "DF"])
-def test_sod_two_ranks_equals_one(comm, scheme):
+def test_ranks_equal_serial_sod(comm, scheme):
+    """Any rank count gives the particles of one rank, matched by id, to 1e-12, with
+    rebalancing forced every 7 steps (the cuts move and particles migrate)."""
     from psph.parallel.comm import SerialComm
     sets = {"t_end": "0.01", "scheme": scheme, "rebalance_every": "7",
             "rebalance_threshold": "1.0"}

@@ -25,15 +25,19 @@ def centre_lattice(dim, rho0=1.3):
 
 
 @pytest.mark.parametrize("dim", [1, 2, 3])
-@pytest.mark.parametrize("kernel", ["C2O2", "C4O4", "C6O6"])
-def test_df_exact_for_linear_fields(dim, kernel):
+@pytest.mark.parametrize("kernel,opts", [
+    ("C2O2", {}), ("C4O4", {}), ("C6O6", {}),
+    ("C4O2", {"df_norm": "moment", "eps_df": 0.05}),
+    ("C6O4", {"df_norm": "moment", "eps_df": 0.2}),
+])
+def test_df_exact_for_linear_fields(dim, kernel, opts):
     x, m, H, deep, c = centre_lattice(dim)
     rng = np.random.default_rng(dim)
     g = rng.normal(size=dim)          # grad p
     A = rng.normal(size=(dim, dim))   # grad v
     p = 5.0 + (x - c) @ g
     v = (x - c) @ A.T
-    cfg = make_cfg(kernel=kernel, scheme="DF", H=H, av=False, ac=False)
+    cfg = make_cfg(kernel=kernel, scheme="DF", H=H, av=False, ac=False, **opts)
     ps = ParticleSet(dim, x=x, v=v, m=m, e=np.ones(len(x)))
     diag, _ = evaluate(ps, cfg)
     # replace p by the linear field (e follows, so the EOS is consistent) and rerun rhs
@@ -153,3 +157,18 @@ def test_pressure_pushes_apart():
             assert ps.dv[0, 0] < 0 < ps.dv[1, 0]
         else:
             assert abs(ps.dv[0, 0]) < 1e-14
+
+
+def test_df_softening_without_renormalisation_is_not_exact():
+    """The check above can fail: eps_df alone (df_norm = S) biases the gradient."""
+    x, m, H, deep, c = centre_lattice(3)
+    g = np.array([1.0, -2.0, 0.5])
+    cfg = make_cfg(kernel="C4O2", scheme="DF", H=H, av=False, ac=False, eps_df=0.05)
+    ps = ParticleSet(3, x=x, m=m, e=np.ones(len(x)))
+    evaluate(ps, cfg)
+    rho = ps.rho[: len(x)].copy()
+    p = 5.0 + (x - c) @ g
+    ps2 = ParticleSet(3, x=x, m=m, rho=rho, e=p / (0.4 * rho))
+    evaluate(ps2, cfg, density=False)
+    want = -g / rho[deep][:, None]
+    assert np.abs(ps2.dv[deep] - want).max() > 1e-3 * np.abs(want).max()

@@ -193,5 +193,5 @@ class CPUBackend:
         self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.m, ps.kind, g.me, *common,
                         self.H, self.n, self.qc, self.gc, self.normw, self.normf, self.w0,
                         cfg.av, cfg.alpha, cfg.beta, cfg.eps, cfg.ac, cfg.alpha_tc,
-                        cfg.eps_df, cfg.s_floor, ps.dv, ps.de, vsig, S)
+                        cfg.eps_df, cfg.s_floor, cfg.df_norm == "moment", ps.dv, ps.de, vsig, S)
         return {"vsig": vsig, "S": S}

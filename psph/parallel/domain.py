@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..particles import FIELDS
+from ..particles import FIELDS, array_module, to_host
 
 
 class Domain:
@@ -68,19 +68,30 @@ class Domain:
         self.cuts = cuts
 
     def rank_of(self, x0):
-        """Owning rank of x coordinates (array)."""
-        r = np.searchsorted(self.cuts, x0, side="right") - 1
-        return np.clip(r, 0, self.comm.size - 1)
+        """Owning rank of x coordinates (numpy or cupy array)."""
+        xp = array_module(x0)
+        r = xp.searchsorted(xp.asarray(self.cuts), x0, side="right") - 1
+        return xp.clip(r, 0, self.comm.size - 1)
+
+    def _alltoallv(self, parts):
+        """Exchange per-rank arrays; device arrays are staged through host memory (the
+        MPI library is not assumed CUDA-aware)."""
+        xp = array_module(parts[0])
+        if self.comm.size == 1:
+            return parts
+        got = self.comm.alltoallv([to_host(p) for p in parts])
+        return [xp.asarray(g) for g in got]
 
     # -- migration ---------------------------------------------------------------
     def wrap(self, ps) -> None:
         """Wrap owned positions into the box on periodic axes."""
         x = ps.x[: ps.n_owned]
+        xp = array_module(x)
         for a in range(self.dim):
             if self.periodic[a]:
-                x[:, a] = self.lo[a] + np.mod(x[:, a] - self.lo[a], self.L[a])
+                x[:, a] = self.lo[a] + xp.mod(x[:, a] - self.lo[a], self.L[a])
                 # mod can return L itself for tiny negative arguments
-                x[:, a] = np.where(x[:, a] >= self.hi[a], self.lo[a], x[:, a])
+                x[:, a] = xp.where(x[:, a] >= self.hi[a], self.lo[a], x[:, a])
 
     def migrate(self, ps) -> int:
         """Send owned particles that left this rank's slab to their owner; returns the
@@ -89,19 +100,20 @@ class Domain:
         self.wrap(ps)
         if self.comm.size == 1:
             return 0
+        xp = ps.xp
         dest = self.rank_of(ps.x[:, 0])
         me = self.comm.rank
-        keep = np.flatnonzero(dest == me)
+        keep = xp.flatnonzero(dest == me)
         leaving_dest = dest[dest != me]
         gone = ps.take_owned(keep)
-        order = np.argsort(leaving_dest, kind="stable")
-        counts = np.bincount(leaving_dest, minlength=self.comm.size)
+        order = xp.argsort(leaving_dest, kind="stable") if xp is np else xp.argsort(leaving_dest)
+        counts = to_host(xp.bincount(leaving_dest, minlength=self.comm.size))
         bounds = np.concatenate([[0], np.cumsum(counts)])
         received = {}
         for name, arr in gone.items():
             arr = arr[order]
             parts = [arr[bounds[r]:bounds[r + 1]] for r in range(self.comm.size)]
-            received[name] = np.concatenate(self.comm.alltoallv(parts))
+            received[name] = xp.concatenate(self._alltoallv(parts))
         ps.add_owned(received)
         return int(len(leaving_dest))
 
@@ -110,6 +122,7 @@ class Domain:
         """Build the halo plan and fill the halos (see the module contract)."""
         assert ps.n == ps.n_owned, "exchange_halos needs a set without halos"
         H, size, me = self.H, self.comm.size, self.comm.rank
+        xp = ps.xp
         x0 = ps.x[:, 0]
         shifts = [0.0]
         if self.periodic[0]:
@@ -122,22 +135,25 @@ class Domain:
             r_last = self.rank_of(xs + H)
             # A particle within H of a face goes to every rank from r_first to r_last.
             span = r_last - r_first
-            for k in range(int(span.max(initial=-1)) + 1):
-                sel = np.flatnonzero(span >= k)
+            kmax = int(span.max()) if len(span) else -1
+            for k in range(kmax + 1):
+                sel = xp.flatnonzero(span >= k)
                 dest = r_first[sel] + k
                 hit = (dest != me) | (s != 0.0)
                 # half-open slabs: a copy is needed only if within H of the slab
                 sel, dest = sel[hit], dest[hit]
-                lo_d = self.cuts[dest] - H
-                hi_d = self.cuts[dest + 1] + H
+                cuts = xp.asarray(self.cuts)
+                lo_d = cuts[dest] - H
+                hi_d = cuts[dest + 1] + H
                 inside = (xs[sel] >= lo_d) & (xs[sel] < hi_d)
                 sel, dest = sel[inside], dest[inside]
-                for r in np.unique(dest):
+                for r in to_host(xp.unique(dest)).tolist():
                     pick = sel[dest == r]
                     idx_parts[r].append(pick)
-                    shift_parts[r].append(np.full(len(pick), s))
-        send_idx = [np.concatenate(p) if p else np.zeros(0, np.int64) for p in idx_parts]
-        send_shift = [np.concatenate(p) if p else np.zeros(0) for p in shift_parts]
+                    shift_parts[r].append(s)
+        send_idx = [xp.concatenate(p) if p else xp.zeros(0, np.int64) for p in idx_parts]
+        send_shift = [xp.concatenate([xp.full(len(i), s) for i, s in zip(p, sh)])
+                      if p else xp.zeros(0) for p, sh in zip(idx_parts, shift_parts)]
         halo = {}
         for name in FIELDS:
             arr = getattr(ps, name)
@@ -146,7 +162,7 @@ class Domain:
                 parts = [a.copy() for a in parts]
                 for a, s in zip(parts, send_shift):
                     a[:, 0] += s
-            halo[name] = np.concatenate(self.comm.alltoallv(parts)) if size > 1 else parts[0]
+            halo[name] = xp.concatenate(self._alltoallv(parts))
         ps.append_halos(halo)
         n_recv = ps.n - ps.n_owned
         images = self._periodic_images(ps)
@@ -159,16 +175,17 @@ class Domain:
         for a in range(1, self.dim):
             if not self.periodic[a]:
                 continue
+            xp = ps.xp
             xa = ps.x[:, a]
             for s, near in ((self.L[a], xa < self.lo[a] + self.H),
                             (-self.L[a], xa >= self.hi[a] - self.H)):
-                src = np.flatnonzero(near)
+                src = xp.flatnonzero(near)
                 img = ps.subset(src)
                 img["x"][:, a] += s
                 blocks.append((src, a, s))
                 n_owned = ps.n_owned
                 for name in FIELDS:
-                    setattr(ps, name, np.concatenate([getattr(ps, name), img[name]]))
+                    setattr(ps, name, xp.concatenate([getattr(ps, name), img[name]]))
                 ps.n_owned = n_owned
         return blocks
 
@@ -179,7 +196,7 @@ class Domain:
         for name in fields:
             arr = getattr(ps, name)
             parts = [arr[i] for i in send_idx]
-            recv = np.concatenate(self.comm.alltoallv(parts)) if self.comm.size > 1 else parts[0]
+            recv = ps.xp.concatenate(self._alltoallv(parts))
             arr[n0: n0 + n_recv] = recv
             pos = n0 + n_recv
             for src, _, _ in images:

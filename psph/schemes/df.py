@@ -14,8 +14,14 @@ nor energy exactly.
 
 Regularisations (both off by default): ``eps_df`` replaces r^2 by r^2 + eps_df H^2 in the
 DF denominators (W / r^2 is singular as r -> 0, which lets close pairs clump);
-``s_floor`` floors S_a at s_floor * rho_a. A pair at exactly the same position has
-r_ab = 0 and contributes nothing.
+``s_floor`` floors S_a at s_floor * rho_a. Softening alone breaks the exactness for
+linear fields (the normalisation no longer matches the softened weights);
+``df_norm = moment`` restores it for any eps_df by replacing S_a with the moment sum
+
+    M_a = rho_a sum_{b!=a} (m_b / rho_b) W_ab r^2 / (r^2 + eps_df H^2)
+
+(which equals S_a on a uniform lattice when eps_df = 0). A pair at exactly the same
+position has r_ab = 0 and contributes nothing.
 """
 import numpy as np
 from numba import njit, prange
@@ -30,7 +36,7 @@ HALO_FIELDS = ("rho", "p", "c")
 def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
         H, n, qc, gc, normw, normf, w0, use_av, alpha, beta, eps, use_ac, alpha_tc,
-        eps_df, s_floor, dv, de, vsig, S):
+        eps_df, s_floor, moment_norm, dv, de, vsig, S):
     """Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
     ``normf`` = sigma / H^(d+2), ``w0`` = W(0)."""
     dim = x.shape[1]
@@ -45,10 +51,6 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         S[i] = rho[i] - m[i] * w0
         if kind[i] == FROZEN:
             continue
-        Sa = S[i]
-        if s_floor > 0.0 and Sa < s_floor * rho[i]:
-            Sa = s_floor * rho[i]
-            S[i] = Sa
         g0 = 0.0   # sum m_b (p_a - p_b) r_ab W / (rho_b r^2)
         g1 = 0.0
         g2 = 0.0
@@ -56,6 +58,7 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         a1 = 0.0
         a2 = 0.0
         div = 0.0  # sum (m_b / rho_b) (v_ab . r_ab / r^2) W
+        msum = 0.0  # sum (m_b / rho_b) W r^2 / (r^2 + eps_df H^2), for df_norm = moment
         heat = 0.0
         vmax = c[i]
         for k in range(lo.shape[1]):
@@ -85,6 +88,7 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                 g1 += gp * dx1
                 g2 += gp * dx2
                 div += ms[j] * vr * wr
+                msum += ms[j] * wr * r2
                 if use_av or use_ac:
                     f = kernel_f(q, n, gc) * normf
                     rhobar = 0.5 * (rho[i] + rhos[j])
@@ -102,6 +106,12 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                 w = c[i] + cs[j] - 3.0 * min(0.0, vr / r)
                 if w > vmax:
                     vmax = w
+        Sa = S[i]
+        if moment_norm:
+            Sa = rho[i] * msum
+        if s_floor > 0.0 and Sa < s_floor * rho[i]:
+            Sa = s_floor * rho[i]
+        S[i] = Sa
         fac = dim / Sa
         dv[i, 0] = -fac * g0 + a0
         if dim > 1:
