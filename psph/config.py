@@ -101,6 +101,9 @@ RUN_PARAMS = (
     nonneg("alpha", 0.5, "AV linear coefficient"),
     nonneg("beta", 1.0, "AV quadratic coefficient"),
     positive("eps", 0.01, "AV softening: mu = H v.r / (r^2 + eps H^2)"),
+    Param("av_kernel", "same", "kernel gradient of the AV and AC terms: same (the run's kernel, "
+          "the method's) or base (the positive CkO2 of the same base: dissipative everywhere)",
+          str, choices=("same", "base")),
     Param("ac", True, "artificial conductivity on/off", bool),
     nonneg("alpha_tc", 0.01, "artificial conductivity coefficient"),
     nonneg("eps_df", 0.0, "DF regularisation: r^2 + eps_df H^2 in the DF denominators (0: off)"),

@@ -35,7 +35,7 @@ from .kernels import get_kernel
 from .parallel.comm import SerialComm
 from .parallel.balance import global_cuts, imbalance, weighted_cuts
 from .parallel.domain import Domain
-from .particles import FLUID
+from .particles import FLUID, to_host
 from .schemes import SCHEMES
 
 
@@ -80,13 +80,15 @@ class Simulation:
             self.domain.set_cuts(cuts)
         keep = np.flatnonzero(self.domain.rank_of(ps.x[:, 0]) == self.comm.rank)
         ps.take_owned(keep)
+        if getattr(self.backend, "xp", np) is not np:
+            ps.to(self.backend.xp)  # particles live on the device from here on
         self.ps = ps
         self.t = 0.0
         self.step_no = 0
         self.snap_no = 0
         self.dt_next = cfg.dt
         self.balance_log = []
-        self.n_fluid = int(self.comm.allreduce(int((ps.kind == FLUID).sum())))
+        self.n_fluid = int(self.comm.allreduce(int((ps.kind[: ps.n_owned] == FLUID).sum())))
         self.n_total = int(self.comm.allreduce(ps.n_owned))
         with self.timers("setup"):
             self.evaluate(migrate=True)
@@ -131,8 +133,8 @@ class Simulation:
         ps = self.ps
         msg = None
         if len(bad_local):
-            i = bad_local[0]
-            pos = ", ".join(f"{v:.6g}" for v in ps.x[i])
+            i = int(bad_local[0])
+            pos = ", ".join(f"{v:.6g}" for v in to_host(ps.x[i]))
             vals = what(i)
             msg = (f"step {self.step_no} (t = {self.t:.6g}): particle id {int(ps.id[i])} at "
                    f"x = ({pos}) has {vals}; {n_bad} particle(s) bad")
@@ -140,31 +142,37 @@ class Simulation:
         raise SimulationFailure(msgs[0])
 
     def _check_state(self):
-        ps, n = self.ps, self.ps.n_owned
+        ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         rho, p = ps.rho[:n], ps.p[:n]
-        bad = np.flatnonzero(~(rho > 0) | ~(p > 0) | ~np.isfinite(rho) | ~np.isfinite(p)
-                             | ~np.isfinite(ps.e[:n]))
-        self._fail(bad, lambda i: f"rho = {rho[i]:.6g}, p = {p[i]:.6g}, e = {ps.e[i]:.6g}")
+        bad = xp.flatnonzero(~(rho > 0) | ~(p > 0) | ~xp.isfinite(rho) | ~xp.isfinite(p)
+                             | ~xp.isfinite(ps.e[:n]))
+        self._fail(bad, lambda i: f"rho = {float(rho[i]):.6g}, p = {float(p[i]):.6g}, "
+                                  f"e = {float(ps.e[i]):.6g}")
 
     def _check_rhs(self, diag):
-        ps, n = self.ps, self.ps.n_owned
+        ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         fluid = ps.kind[:n] == FLUID
-        ok = np.isfinite(ps.dv[:n]).all(axis=1) & np.isfinite(ps.de[:n])
+        ok = xp.isfinite(ps.dv[:n]).all(axis=1) & xp.isfinite(ps.de[:n])
         S = diag.get("S")
         if S is not None:
             ok &= ~fluid | (S > 0)
-        bad = np.flatnonzero(~ok)
-        self._fail(bad, lambda i: (f"S_a = {S[i]:.6g} (rho = {ps.rho[i]:.6g}, m W(0) = "
-                                   f"{ps.m[i] * self.kernel.w0(self.cfg.H):.6g})" if S is not None
-                                   else "") + f" dv = {ps.dv[i]}, de = {ps.de[i]:.6g}")
+        bad = xp.flatnonzero(~ok)
+
+        def what(i):
+            s = ""
+            if S is not None:
+                s = (f"S_a = {float(S[i]):.6g} (rho = {float(ps.rho[i]):.6g}, m W(0) = "
+                     f"{float(ps.m[i]) * self.kernel.w0(self.cfg.H):.6g}) ")
+            return s + f"dv = {to_host(ps.dv[i])}, de = {float(ps.de[i]):.6g}"
+        self._fail(bad, what)
 
     def _dt(self, diag):
         cfg = self.cfg
         if cfg.dt_mode == "fixed":
             return cfg.dt
         n = self.ps.n_owned
-        vsig = float(diag["vsig"].max(initial=0.0))
-        amax = float(np.sqrt((self.ps.dv[:n] ** 2).sum(axis=1)).max(initial=0.0))
+        vsig = float(diag["vsig"].max()) if n else 0.0
+        amax = float(((self.ps.dv[:n] ** 2).sum(axis=1)).max()) ** 0.5 if n else 0.0
         dt = cfg.dt
         if vsig > 0:
             dt = min(dt, cfg.cfl * 0.5 * cfg.H / vsig)
@@ -195,7 +203,7 @@ class Simulation:
         moved = force or before >= self.cfg.rebalance_threshold
         if moved:
             n = ps.n_owned
-            cuts = global_cuts(self.comm, ps.x[:n, 0], np.ones(n), self.comm.size)
+            cuts = global_cuts(self.comm, to_host(ps.x[:n, 0]), np.ones(n), self.comm.size)
             if self.domain.periodic[0]:
                 cuts[0], cuts[-1] = self.domain.lo[0], self.domain.hi[0]
             self.domain.set_cuts(cuts)
@@ -238,12 +246,12 @@ class Simulation:
         ps, n = self.ps, self.ps.n_owned
         m, v, e = ps.m[:n], ps.v[:n], ps.e[:n]
         mass = self.comm.allreduce(float(m.sum()))
-        mom = self.comm.allreduce((m[:, None] * v).sum(axis=0))
+        mom = self.comm.allreduce(to_host((m[:, None] * v).sum(axis=0)))
         energy = self.comm.allreduce(float((m * (e + 0.5 * (v * v).sum(axis=1))).sum()))
         return {"mass": mass, "momentum": mom, "energy": energy}
 
     def metrics(self) -> dict:
-        terms = self.scene.metric_terms(self.ps, self.t)
+        terms = self.scene.metric_terms(self.ps.host_copy(), self.t)
         reduced = {k: self.comm.allreduce(v, op) for k, (op, v) in sorted(terms.items())}
         out = self.scene.finish_metrics(reduced, self.t)
         now, t0 = self.totals(), self.totals0
@@ -264,7 +272,8 @@ class Simulation:
         name = name or f"snap_{self.snap_no:04d}.h5"
         self.snap_no += 1
         with self.timers("output"):
-            path = write_snapshot(self.outdir / name, self.ps, self.comm, {
+            ps = self.ps if self.ps.xp is np else self.ps.host_copy()
+            path = write_snapshot(self.outdir / name, ps, self.comm, {
                 "time": self.t, "step": self.step_no, "scene": self.scene.name,
                 "kernel": self.cfg.kernel, "scheme": self.cfg.scheme, "dim": self.scene.dim,
                 "config": dict(self.cfg)})

@@ -110,11 +110,12 @@ def random_cloud(dim, n=300, seed=3):
 
 
 @pytest.mark.parametrize("dim", [1, 2, 3])
-@pytest.mark.parametrize("kernel", ["C2O2", "C6O4"])
-def test_kd_conserves_momentum_and_energy(dim, kernel):
+@pytest.mark.parametrize("kernel,av_kernel", [("C2O2", "same"), ("C6O4", "same"), ("C6O4", "base")])
+def test_kd_conserves_momentum_and_energy(dim, kernel, av_kernel):
     """KD with AV and AC: sum m dv = 0 and sum m (v.dv + de) = 0 to rounding."""
     ps = random_cloud(dim)
-    cfg = make_cfg(kernel=kernel, scheme="KD", H=0.35, alpha=1.0, alpha_tc=0.5)
+    cfg = make_cfg(kernel=kernel, scheme="KD", H=0.35, alpha=1.0, alpha_tc=0.5,
+                   av_kernel=av_kernel)
     evaluate(ps, cfg)
     n = ps.n_owned
     m, v = ps.m[:n], ps.v[:n]
@@ -172,3 +173,23 @@ def test_df_softening_without_renormalisation_is_not_exact():
     evaluate(ps2, cfg, density=False)
     want = -g / rho[deep][:, None]
     assert np.abs(ps2.dv[deep] - want).max() > 1e-3 * np.abs(want).max()
+
+
+@pytest.mark.parametrize("scheme", ["KD", "DF"])
+def test_base_kernel_viscosity_heats_where_the_kernel_gradient_flips(scheme):
+    """Two particles approaching at a distance where C4O4's gradient is positive (beyond
+    its minimum): the AV of the kernel itself cools them (anti-dissipative), the base
+    kernel's AV (av_kernel = base) heats them."""
+    from psph.kernels import get_kernel
+    H = 0.3
+    r = 0.8 * H
+    assert get_kernel("C4O4", 1).dw_dr(r, H) > 0
+    base = dict(x=np.array([[0.0], [r]]), m=np.ones(2), v=np.array([[1.0], [-1.0]]),
+                e=np.ones(2))
+    heat = {}
+    for av_kernel in ("same", "base"):
+        ps_on, ps_off = ParticleSet(1, **base), ParticleSet(1, **base)
+        evaluate(ps_on, make_cfg(scheme=scheme, kernel="C4O4", H=H, ac=False, av_kernel=av_kernel))
+        evaluate(ps_off, make_cfg(scheme=scheme, kernel="C4O4", H=H, ac=False, av=False))
+        heat[av_kernel] = ps_on.de - ps_off.de
+    assert (heat["same"] < 0).all() and (heat["base"] > 0).all()

@@ -29,6 +29,13 @@ reflecting boundary (mirror ghost cells; the face area there is zero).
 
 Outer boundaries are transmissive (zero-gradient ghost cells).
 
+Time step: ``dt = CFL * min_i(w_i / (|u_i| + c_i))`` with the effective width
+``w_i = 2 V_i / (A_{i-1/2} + A_{i+1/2})`` (``= dx`` in planar geometry and
+away from the origin; ``2 dr / 3`` in the first spherical cell).  With the
+plain ``dr``, MUSCL-Hancock is unstable in the first spherical cell for
+CFL >~ 0.7 (round-off perturbations at r = 0 grow exponentially); the width
+correction removes that at the default CFL 0.8.
+
 Problems
 --------
 ``shu_osher``      Shu & Osher (1989) shock / entropy-wave interaction,
@@ -40,17 +47,26 @@ Problems
 
 Usage
 -----
-::
+The stored files psph/exact/data/*_ref.txt were made with (about 1.5 min and
+1 min on one core; numpy only)::
 
-    python tools/fv_reference.py shu_osher --cells 8000 -o psph/exact/data/shu_osher_ref.txt
-    python tools/fv_reference.py sod_spherical --cells 4000 -o psph/exact/data/sod_spherical_ref.txt
+    python tools/fv_reference.py shu_osher --cells 16000 -o psph/exact/data/shu_osher_ref.txt
+    python tools/fv_reference.py sod_spherical --cells 16000 -o psph/exact/data/sod_spherical_ref.txt
+
+Comparison with an independent table, and a convergence study::
+
     python tools/fv_reference.py shu_osher --cells 8000 --check /work/shared/reference/shuosher_ref_8000.txt
     python tools/fv_reference.py shu_osher --convergence 2000 4000 8000 16000
 
 Output files are plain text: comment lines (``#``) with the solver settings
 and the generating command, then a ``# x rho u p`` header, then one line per
-stored cell centre.  ``--stride k`` stores every k-th cell (cell centres, no
-averaging) to keep the files small.
+stored cell centre.  To keep the files small the rows are thinned with an
+error-controlled criterion (``--thin TOL``, default 1e-5): a cell is left out
+only when linear interpolation between the stored neighbours reproduces its
+rho, u and p to TOL times the field's range.  Shocks, contacts and the
+short entropy waves keep every cell; constant and smooth regions are thinned.
+``--stride k`` in addition keeps only every k-th cell before thinning.  Stored
+values are the computed cell values (nothing is averaged).
 """
 
 import argparse
@@ -89,7 +105,6 @@ class Problem:
     right_bc: str
     init: object  # callable(x) -> (rho, u, p)
     description: str = ""
-    default_stride: int = 1
 
 
 def _shu_osher_init(x):
@@ -125,7 +140,6 @@ PROBLEMS = {
             "Shu-Osher shock/entropy-wave interaction: x<-4: rho=27/7, "
             "u=4*sqrt(35)/9, p=31/3; else rho=1+0.2*sin(5x), u=0, p=1"
         ),
-        default_stride=4,
     ),
     "sod_spherical": Problem(
         name="sod_spherical",
@@ -140,12 +154,13 @@ PROBLEMS = {
         description=(
             "spherical Sod: r<0.5: rho=1, p=1; r>0.5: rho=0.125, p=0.1; u=0"
         ),
-        default_stride=2,
     ),
 }
 
 # Default resolutions used for the stored files in psph/exact/data.
-DEFAULT_CELLS = {"shu_osher": 16000, "sod_spherical": 8000}
+DEFAULT_CELLS = {"shu_osher": 16000, "sod_spherical": 16000}
+# Default thinning tolerance (relative to each field's range) for stored files.
+DEFAULT_THIN = 1e-5
 
 
 # --------------------------------------------------------------------------
@@ -269,11 +284,17 @@ class _Grid:
             # ratio dA/V (-> 2/r for r >> dr); used in the Hancock predictor
             # through the primitive-form source -2 u/r
             self.two_over_r = self.dA / self.V
+            # effective cell width for the time-step limit: 2 V / (A_- + A_+)
+            # (= dr away from the origin, 2 dr / 3 in the first cell).  With
+            # the plain dr, MUSCL-Hancock is unstable in the first cell for
+            # CFL >~ 0.7 (V/A = dr/3 there): perturbations at r = 0 grow.
+            self.width = 2.0 * self.V / (self.A[:-1] + self.A[1:])
         else:
             self.A = np.ones(cells + 1)
             self.V = np.full(cells, self.dx)
             self.dA = np.zeros(cells)
             self.two_over_r = np.zeros(cells)
+            self.width = np.full(cells, self.dx)
 
 
 def _fill_ghosts(W, problem: Problem):
@@ -339,11 +360,15 @@ def _rhs(U, grid: _Grid, problem: Problem, limiter, W_pad):
     return dU
 
 
-def _max_signal(U, gamma):
+def _max_signal(U, gamma, width=None):
+    """max(|u| + c), or with ``width`` max((|u| + c) / width) (an inverse time)."""
     rho, u, p = _cons_to_prim(U, gamma)
     if np.any(rho <= 0.0) or np.any(p <= 0.0) or not np.all(np.isfinite(U)):
         raise FloatingPointError("non-positive density/pressure or NaN in solution")
-    return float(np.max(np.abs(u) + np.sqrt(gamma * p / rho)))
+    s = np.abs(u) + np.sqrt(gamma * p / rho)
+    if width is not None:
+        s = s / width
+    return float(np.max(s))
 
 
 def solve(
@@ -372,14 +397,11 @@ def solve(
     rho0, u0, p0 = (np.asarray(a, dtype=float) for a in init(grid.xc))
     U = _prim_to_cons(rho0, u0, p0, g)
     W_pad = np.empty((3, cells + 2 * NG))
-    n = cells
-    dx = grid.dx
     t = 0.0
     steps = 0
     t0 = time.perf_counter()
     while t < t_end * (1.0 - 1e-14):
-        smax = _max_signal(U, g)
-        dt = cfl * dx / smax
+        dt = cfl / _max_signal(U, g, grid.width)
         if t + dt >= t_end:
             dt = t_end - t
         if scheme == "rk2":
@@ -395,7 +417,20 @@ def solve(
     wall = time.perf_counter() - t0
     _max_signal(U, g)
     rho, u, p = _cons_to_prim(U, g)
-    return Solution(problem, grid.xc.copy(), rho, u, p, t, cells, cfl, limiter, scheme, steps, wall)
+    # did any wave reach a transmissive boundary? (the boundary cells still
+    # hold their initial values if not; the stored problems are set up so
+    # that nothing leaves the domain before t_end)
+    disturbed = {}
+    for side, bc, i in (("left", problem.left_bc, 0), ("right", problem.right_bc, -1)):
+        if bc == "transmissive":
+            disturbed[side] = bool(
+                abs(rho[i] - rho0[i]) > 1e-9 * abs(rho0[i])
+                or abs(u[i] - u0[i]) > 1e-9 * (1.0 + abs(u0[i]))
+                or abs(p[i] - p0[i]) > 1e-9 * abs(p0[i])
+            )
+    info = {"boundary_disturbed": disturbed}
+    return Solution(problem, grid.xc.copy(), rho, u, p, t, cells, cfl, limiter, scheme, steps, wall,
+                    info)
 
 
 def _hancock_step(U, dt, grid: _Grid, problem: Problem, limiter, W_pad):
@@ -408,18 +443,20 @@ def _hancock_step(U, dt, grid: _Grid, problem: Problem, limiter, W_pad):
     D = _face_states(W_pad, limiter)  # slopes of padded cells 1..n+2
     Wc = W_pad[:, 1:-1]
     r_, u_, p_ = Wc
-    dr, du, dp = D
+    drho, du, dp = D
     h = 0.5 * dt / grid.dx
     # primitive-form predictor: W_t + A(W) W_x = S(W)
-    pr_r = -h * (u_ * dr + r_ * du)
+    pr_r = -h * (u_ * drho + r_ * du)
     pr_u = -h * (u_ * du + dp / r_)
     pr_p = -h * (g * p_ * du + u_ * dp)
     if grid.spherical:
-        # geometric sources -2 rho u / r, -2 gamma p u / r; for ghost cells use
-        # the mirrored/extrapolated value of the adjacent interior cell.
+        # geometric sources -2 rho u / r, -2 gamma p u / r (2/r -> dA/V)
         tor = np.empty(n + 2)
         tor[1:-1] = grid.two_over_r
-        tor[0] = grid.two_over_r[0]  # mirror ghost: (-u)/(-r) = u/r
+        # ghost cells: the mirror ghost at r < 0 has u -> -u and 1/r -> -1/r, so
+        # its source mirrors that of cell 0 (it only enters the r = 0 flux,
+        # which has zero area); the outer ghost copies the last cell.
+        tor[0] = -grid.two_over_r[0] if problem.left_bc == "reflecting" else grid.two_over_r[0]
         tor[-1] = grid.two_over_r[-1]
         pr_r = pr_r - 0.5 * dt * tor * r_ * u_
         pr_p = pr_p - 0.5 * dt * tor * g * p_ * u_
@@ -439,20 +476,70 @@ def _hancock_step(U, dt, grid: _Grid, problem: Problem, limiter, W_pad):
 # --------------------------------------------------------------------------
 # I/O and comparison
 # --------------------------------------------------------------------------
-def write_solution(sol: Solution, path, stride: int = 1, command: str | None = None):
-    """Write every ``stride``-th cell centre as text (x rho u p)."""
+def thin_indices(fields, tol, max_gap=None):
+    """Indices of a subset of points reproducing ``fields`` by linear interpolation.
+
+    Error-controlled thinning (Douglas-Peucker on several fields at once): a
+    point is dropped only if linear interpolation between the kept
+    neighbours reproduces every field at every dropped point to within
+    ``tol * (max(f) - min(f))``.  Discontinuities and short waves therefore
+    keep their full resolution while constant/smooth regions are thinned.
+    ``max_gap`` (cells) optionally limits the spacing of kept points.
+    """
+    fields = [np.asarray(f, dtype=float) for f in fields]
+    n = fields[0].size
+    if n <= 2 or tol <= 0.0:
+        return np.arange(n)
+    scales = [max(float(np.ptp(f)), 1e-300) for f in fields]
+    keep = np.zeros(n, bool)
+    keep[0] = keep[-1] = True
+    stack = [(0, n - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j - i < 2:
+            continue
+        k = np.arange(i + 1, j)
+        w = (k - i) / (j - i)
+        err = np.zeros(k.size)
+        for f, sc in zip(fields, scales):
+            err = np.maximum(err, np.abs(f[i] + w * (f[j] - f[i]) - f[k]) / sc)
+        m = int(np.argmax(err))
+        if err[m] > tol or (max_gap is not None and j - i > max_gap):
+            mid = int(k[m]) if err[m] > tol else (i + j) // 2
+            keep[mid] = True
+            stack.append((i, mid))
+            stack.append((mid, j))
+    return np.flatnonzero(keep)
+
+
+def write_solution(sol: Solution, path, stride: int = 1, thin: float = 0.0,
+                   max_gap=None, command: str | None = None):
+    """Write a subset of the cell centres as text (x rho u p).
+
+    ``stride``: keep every ``stride``-th cell (first index ``stride // 2``);
+    ``thin`` > 0: then drop further cells by error-controlled thinning
+    (:func:`thin_indices`) with relative tolerance ``thin``.  Stored values
+    are exact cell values; nothing is averaged.
+    """
     stride = max(1, int(stride))
-    # centre the sampled cells in their blocks: take cell index stride//2 + k*stride
     idx = np.arange(stride // 2, sol.cells, stride)
+    if thin > 0.0:
+        sub = thin_indices([sol.rho[idx], sol.u[idx], sol.p[idx]], thin, max_gap)
+        idx = idx[sub]
     pb = sol.problem
     lines = [
         f"# psph finite-volume reference solution: {pb.name}",
         f"# problem: {pb.description}",
-        f"# solver: 1D Euler, {pb.geometry} geometry, MUSCL ({sol.limiter} limiter on primitive variables) + "
-        f"{'MUSCL-Hancock predictor' if sol.scheme == 'hancock' else 'SSP-RK2'}, HLLC flux (Einfeldt speeds), ideal gas",
+        f"# solver: tools/fv_reference.py, 1D Euler, {pb.geometry} geometry, MUSCL ({sol.limiter} limiter on "
+        f"primitive variables) + {'MUSCL-Hancock' if sol.scheme == 'hancock' else 'SSP-RK2'}, "
+        f"HLLC flux (Einfeldt speeds), ideal gas",
         f"# domain = [{pb.xmin:g}, {pb.xmax:g}]; boundaries: left {pb.left_bc}, right {pb.right_bc}",
         f"# cells = {sol.cells}",
-        f"# stride = {stride} (stored every {stride}-th cell centre, first index {stride // 2}; {idx.size} rows)",
+        f"# stored rows = {idx.size} cell centres (stride = {stride}, thinning tolerance = {thin:g}"
+        f"{'' if max_gap is None else f', max gap = {max_gap} cells'}; "
+        f"linear interpolation between rows reproduces all computed cell values to "
+        f"{thin:g} x field range)" if thin > 0 else
+        f"# stored rows = {idx.size} cell centres (every {stride}-th cell, first index {stride // 2})",
         f"# cfl = {sol.cfl:g}",
         f"# steps = {sol.steps}",
         f"# time = {sol.t:.10g}",
@@ -461,19 +548,18 @@ def write_solution(sol: Solution, path, stride: int = 1, command: str | None = N
     if command:
         lines.append(f"# command: {command}")
     lines.append("# x rho u p")
-    body = np.column_stack([sol.x[idx], sol.rho[idx], sol.u[idx], sol.p[idx]])
-    # x needs ~8 significant digits to keep the cell centres exact; 6 for data
     with open(path, "w") as fh:
         fh.write("\n".join(lines) + "\n")
-        for row in body:
-            fh.write(f"{row[0]:.7g} {row[1]:.6e} {_fmt_u(row[2])} {row[3]:.6e}\n")
+        for i in idx:
+            fh.write(f"{sol.x[i]:.10g} {sol.rho[i]:.8g} {_fmt_u(sol.u[i])} {sol.p[i]:.8g}\n")
+    return idx
 
 
 def _fmt_u(v):
     # velocities that are pure round-off (|u| < 1e-12) are written as 0
     if abs(v) < 1e-12:
         return "0"
-    return f"{v:.6e}"
+    return f"{v:.8g}"
 
 
 def read_table(path):
@@ -521,9 +607,14 @@ def main(argv=None):
     ap.add_argument("--cfl", type=float, default=0.8)
     ap.add_argument("--limiter", choices=["minmod", "vanleer", "mc", "none"], default="mc")
     ap.add_argument("--scheme", choices=["hancock", "rk2"], default="hancock")
-    ap.add_argument("--stride", type=int, default=None,
-                    help="store every k-th cell (default: problem-specific, "
-                         + ", ".join(f"{k}: {v.default_stride}" for k, v in PROBLEMS.items()) + ")")
+    ap.add_argument("--stride", type=int, default=1,
+                    help="store every k-th cell (default 1, i.e. all cells before thinning)")
+    ap.add_argument("--thin", type=float, default=DEFAULT_THIN,
+                    help="error-controlled thinning of the stored rows: drop a cell when linear "
+                         "interpolation between kept cells reproduces rho, u, p there to THIN x "
+                         "field range (default %(default)g; 0 disables)")
+    ap.add_argument("--max-gap", type=int, default=None,
+                    help="with --thin: at most this many cells between stored rows")
     ap.add_argument("-o", "--output", default=None, help="write the solution to this file")
     ap.add_argument("--check", default=None, metavar="FILE",
                     help="compare with an independent x rho u p table; print L1 differences")
@@ -534,7 +625,6 @@ def main(argv=None):
     args = ap.parse_args(argv)
     pb = PROBLEMS[args.problem]
     cells = args.cells or DEFAULT_CELLS[pb.name]
-    stride = pb.default_stride if args.stride is None else args.stride
 
     if args.convergence:
         sols = []
@@ -556,15 +646,15 @@ def main(argv=None):
 
     sol = solve(pb, cells, cfl=args.cfl, limiter=args.limiter, scheme=args.scheme)
     print(f"{pb.name}: {cells} cells, {sol.steps} steps, t = {sol.t:.6g}, wall {sol.wall:.1f} s")
-    if pb.right_bc == "transmissive" and pb.name == "sod_spherical":
-        r0, u0, p0 = pb.init(sol.x[-1:])
-        if abs(sol.rho[-1] - r0[0]) > 1e-10 or abs(sol.p[-1] - p0[0]) > 1e-10:
-            print("WARNING: disturbance reached the outer boundary", file=sys.stderr)
+    for side, hit in sol.info["boundary_disturbed"].items():
+        if hit:
+            print(f"WARNING: a wave reached the {side} (transmissive) boundary", file=sys.stderr)
     if args.output:
         cmd = "python tools/fv_reference.py " + " ".join(shlex.quote(a) for a in
                                                         (sys.argv[1:] if argv is None else argv))
-        write_solution(sol, args.output, stride=stride, command=cmd)
-        print(f"wrote {args.output} (stride {stride})")
+        idx = write_solution(sol, args.output, stride=args.stride, thin=args.thin,
+                             max_gap=args.max_gap, command=cmd)
+        print(f"wrote {args.output}: {idx.size} rows (stride {args.stride}, thin {args.thin:g})")
     if args.check:
         ref = read_table(args.check)
         _print_l1(f"vs {args.check}", l1_differences(sol.x, vars(sol), ref, window=args.window))

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..kernels import get_kernel
 from ..schemes import SCHEMES
 
 # Cell keys are int64; this many cells per axis still fits in 3D.
@@ -149,6 +150,10 @@ class CPUBackend:
         self.normw = self.sigma / self.H ** d
         self.normf = self.sigma / self.H ** (d + 2)
         self.w0 = kernel.w0(self.H)
+        # AV/AC gradient: the kernel's own, or its positive base kernel CkO2
+        self.own_av = cfg.av_kernel == "base" and not kernel.name.endswith("O2")
+        self.gc_av = (get_kernel(kernel.name[:3] + "2", kernel.dim).packed()[3]
+                      if self.own_av else self.gc)
         self.grid = None
 
     def neighbours(self, ps) -> None:
@@ -187,11 +192,12 @@ class CPUBackend:
         if cfg.scheme == "KD":
             self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.kind, g.me, *common,
                             self.H, self.n, self.gc, self.normf, cfg.av, cfg.alpha, cfg.beta,
-                            cfg.eps, cfg.ac, cfg.alpha_tc, ps.dv, ps.de, vsig)
+                            cfg.eps, cfg.ac, cfg.alpha_tc, self.gc_av, self.own_av,
+                            ps.dv, ps.de, vsig)
             return {"vsig": vsig}
         S = np.empty(n)
         self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.m, ps.kind, g.me, *common,
                         self.H, self.n, self.qc, self.gc, self.normw, self.normf, self.w0,
                         cfg.av, cfg.alpha, cfg.beta, cfg.eps, cfg.ac, cfg.alpha_tc,
-                        cfg.eps_df, cfg.s_floor, cfg.df_norm == "moment", ps.dv, ps.de, vsig, S)
+                        cfg.eps_df, cfg.s_floor, cfg.df_norm == "moment", self.gc_av, ps.dv, ps.de, vsig, S)
         return {"vsig": vsig, "S": S}

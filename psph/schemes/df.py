@@ -36,9 +36,10 @@ HALO_FIELDS = ("rho", "p", "c")
 def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
         H, n, qc, gc, normw, normf, w0, use_av, alpha, beta, eps, use_ac, alpha_tc,
-        eps_df, s_floor, moment_norm, dv, de, vsig, S):
+        eps_df, s_floor, moment_norm, gc_av, dv, de, vsig, S):
     """Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
-    ``normf`` = sigma / H^(d+2), ``w0`` = W(0)."""
+    ``normf`` = sigma / H^(d+2), ``w0`` = W(0); ``gc_av`` is the kernel gradient used
+    by the AV and AC terms (the kernel's own, or the positive base kernel CkO2)."""
     dim = x.shape[1]
     H2 = H * H
     inv_H = 1.0 / H
@@ -90,7 +91,7 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                 div += ms[j] * vr * wr
                 msum += ms[j] * wr * r2
                 if use_av or use_ac:
-                    f = kernel_f(q, n, gc) * normf
+                    f = kernel_f(q, n, gc_av) * normf
                     rhobar = 0.5 * (rho[i] + rhos[j])
                     h = 0.0
                     if use_av:

@@ -20,10 +20,11 @@ HALO_FIELDS = ("rho", "p", "c")
 @njit(parallel=True, cache=True)
 def rhs(n_owned, x, v, e, rho, p, c, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
-        H, n, gc, normf, use_av, alpha, beta, eps, use_ac, alpha_tc,
+        H, n, gc, normf, use_av, alpha, beta, eps, use_ac, alpha_tc, gc_av, own_av,
         dv, de, vsig):
     """Fill dv, de and the signal speed vsig of owned FLUID particles (0 for FROZEN).
-    ``normf`` = sigma / H^(d+2)."""
+    ``normf`` = sigma / H^(d+2). With ``own_av`` the AV and AC terms use the kernel
+    gradient of ``gc_av`` (the positive base kernel CkO2) instead of the kernel's own."""
     dim = x.shape[1]
     H2 = H * H
     inv_H = 1.0 / H
@@ -67,15 +68,18 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
                 pi_ab = 0.0
                 if use_av:
                     pi_ab = viscosity_pi(vr, r2, H, eps, alpha, beta, 0.5 * (c[i] + cs[j]), rhobar)
-                coef = ms[j] * (pa_rho2 + ps[j] / (rhos[j] * rhos[j]) + pi_ab) * f
+                fa = f
+                if own_av:
+                    fa = kernel_f(r * inv_H, n, gc_av) * normf
+                coef = ms[j] * ((pa_rho2 + ps[j] / (rhos[j] * rhos[j])) * f + pi_ab * fa)
                 acc0 -= coef * dx0
                 acc1 -= coef * dx1
                 acc2 -= coef * dx2
                 work_p += ms[j] * vr * f
                 # v_ab . grad W = f vr ;  (r_ab / r) . grad W = f r
-                h = 0.5 * pi_ab * vr * f
+                h = 0.5 * pi_ab * vr * fa
                 if use_ac:
-                    h += conductivity_theta(alpha_tc, p[i], ps[j], e[i], es[j], rhobar) * f * r
+                    h += conductivity_theta(alpha_tc, p[i], ps[j], e[i], es[j], rhobar) * fa * r
                 heat += ms[j] * h
                 w = c[i] + cs[j] - 3.0 * min(0.0, vr / r)
                 if w > vmax:
