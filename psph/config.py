@@ -113,6 +113,8 @@ RUN_PARAMS = (
     nonneg("s_floor", 0.0, "DF regularisation: S_a floored at s_floor * rho_a (0: off)"),
     nonneg("snap_dt", 0.0, "simulation time between snapshots (0: initial and final only)"),
     nonneg("snap_steps", 0, "steps between snapshots (0: off)", int),
+    nonneg("snap_wall", 0.0, "wall-clock minutes between restart checkpoints "
+           "(snap_restart.h5; 0: off)"),
     nonneg("rebalance_every", 0, "steps between load-balance checks under MPI (0: never)", int),
     Param("rebalance_threshold", 1.05, "rebalance when max/mean particle load exceeds this "
           "(1: at every check)", float, minimum=1.0),

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .backends import make_backend
-from .io.snapshot import write_snapshot
+from .io.parallel import load_for_restart, write
 from .kernels import get_kernel
 from .parallel.comm import SerialComm
 from .parallel.balance import global_cuts, imbalance, weighted_cuts
@@ -59,7 +59,11 @@ class Timers:
 class Simulation:
     """A run of one scene with one resolved config on one communicator."""
 
-    def __init__(self, scene, cfg, comm=None, backend="cpu", outdir=None, log=None):
+    def __init__(self, scene, cfg, comm=None, backend="cpu", outdir=None, log=None,
+                 restart=None):
+        """Set up the run: initial particles of the scene (evaluated once), or, with
+        ``restart`` (a snapshot path), the stored state of an earlier run, continued
+        exactly: positions, velocities, energies and the last right-hand side."""
         self.scene = scene
         self.cfg = cfg
         self.comm = comm or SerialComm()
@@ -71,28 +75,61 @@ class Simulation:
         self.backend = make_backend(backend, self.kernel, cfg)
         lo, hi, periodic = scene.box()
         self.domain = Domain(self.comm, scene.dim, lo, hi, periodic, cfg.H)
-        ps = scene.initial_particles()
-        self.domain.wrap(ps)
-        if self.comm.size > 1:  # every rank holds the same initial set: same cuts
-            cuts = weighted_cuts(ps.x[:, 0], np.ones(ps.n), self.comm.size)
-            if self.domain.periodic[0]:
-                cuts[0], cuts[-1] = self.domain.lo[0], self.domain.hi[0]
-            self.domain.set_cuts(cuts)
-        keep = np.flatnonzero(self.domain.rank_of(ps.x[:, 0]) == self.comm.rank)
-        ps.take_owned(keep)
-        if getattr(self.backend, "xp", np) is not np:
-            ps.to(self.backend.xp)  # particles live on the device from here on
-        self.ps = ps
         self.t = 0.0
         self.step_no = 0
         self.snap_no = 0
         self.dt_next = cfg.dt
+        self.next_snap_t = cfg.snap_dt if cfg.snap_dt > 0 else np.inf
         self.balance_log = []
+        self.output_log = []
+        self.stop_signal = None
+        if restart is None:
+            ps = scene.initial_particles()
+            self.domain.wrap(ps)
+            if self.comm.size > 1:  # every rank holds the same initial set: same cuts
+                self._set_cuts(weighted_cuts(ps.x[:, 0], np.ones(ps.n), self.comm.size))
+            keep = np.flatnonzero(self.domain.rank_of(ps.x[:, 0]) == self.comm.rank)
+            ps.take_owned(keep)
+        else:
+            ps = self._load(restart)
+        if getattr(self.backend, "xp", np) is not np:
+            ps.to(self.backend.xp)  # particles live on the device from here on
+        self.ps = ps
         self.n_fluid = int(self.comm.allreduce(int((ps.kind[: ps.n_owned] == FLUID).sum())))
         self.n_total = int(self.comm.allreduce(ps.n_owned))
-        with self.timers("setup"):
-            self.evaluate(migrate=True)
-        self.totals0 = self.totals()
+        if restart is None:
+            with self.timers("setup"):
+                self.evaluate(migrate=True)
+            self.totals0 = self.totals()
+
+    def _set_cuts(self, cuts):
+        if self.domain.periodic[0]:
+            cuts[0], cuts[-1] = self.domain.lo[0], self.domain.hi[0]
+        self.domain.set_cuts(cuts)
+
+    def _load(self, path):
+        """Particles and counters of a restart snapshot. On the rank count that wrote it
+        every rank takes back its own rows and cuts (bit-identical continuation);
+        otherwise new cuts from the particles and a migration."""
+        ps, attrs = load_for_restart(path, self.comm)
+        self.t = float(attrs["time"])
+        self.step_no = int(attrs["step"])
+        self.snap_no = int(attrs.get("snap_no", 0))
+        self.dt_next = float(attrs.get("dt_next", self.cfg.dt))
+        if self.cfg.snap_dt > 0:
+            self.next_snap_t = float(attrs.get("next_snap_t", self.t + self.cfg.snap_dt))
+        t0 = json.loads(attrs["totals0"]) if isinstance(attrs.get("totals0"), str) else attrs.get("totals0")
+        self.totals0 = {"mass": t0["mass"], "momentum": np.array(t0["momentum"]),
+                        "energy": t0["energy"]}
+        cuts = attrs.get("cuts")
+        if cuts is not None and int(attrs.get("n_ranks", 0)) == self.comm.size:
+            self.domain.set_cuts(np.asarray(cuts, float))
+        elif self.comm.size > 1:
+            self._set_cuts(global_cuts(self.comm, ps.x[:, 0], np.ones(ps.n), self.comm.size))
+        self.domain.migrate(ps)
+        frozen = ps.kind != FLUID  # c is not stored; fluid c is recomputed by the EOS
+        ps.c[frozen] = np.sqrt(self.cfg.gamma * ps.p[frozen] / ps.rho[frozen])
+        return ps
 
     # -- one right-hand-side evaluation ----------------------------------------------
     def evaluate(self, migrate: bool):
@@ -203,10 +240,7 @@ class Simulation:
         moved = force or before >= self.cfg.rebalance_threshold
         if moved:
             n = ps.n_owned
-            cuts = global_cuts(self.comm, to_host(ps.x[:n, 0]), np.ones(n), self.comm.size)
-            if self.domain.periodic[0]:
-                cuts[0], cuts[-1] = self.domain.lo[0], self.domain.hi[0]
-            self.domain.set_cuts(cuts)
+            self._set_cuts(global_cuts(self.comm, to_host(ps.x[:n, 0]), np.ones(n), self.comm.size))
         self.balance_log.append({"step": self.step_no, "t": self.t, "imbalance": before,
                                  "rebalanced": bool(moved)})
 
@@ -266,18 +300,30 @@ class Simulation:
             out["conservation"]["momentum_change_expected"] = expected(self.t).tolist()
         return out
 
-    def snapshot(self, name=None):
+    def snapshot(self, name=None, reason="cadence"):
+        """Write a snapshot (collective) with everything a restart needs; returns the
+        path. Numbered snapshots count up; named ones (restart, failed) do not."""
         if self.outdir is None:
             return None
-        name = name or f"snap_{self.snap_no:04d}.h5"
-        self.snap_no += 1
+        if name is None:
+            name = f"snap_{self.snap_no:04d}.h5"
+            self.snap_no += 1
         with self.timers("output"):
             ps = self.ps if self.ps.xp is np else self.ps.host_copy()
-            path = write_snapshot(self.outdir / name, ps, self.comm, {
+            t0 = self.totals0
+            w = write(self.outdir / name, ps, self.comm, {
                 "time": self.t, "step": self.step_no, "scene": self.scene.name,
                 "kernel": self.cfg.kernel, "scheme": self.cfg.scheme, "dim": self.scene.dim,
-                "config": dict(self.cfg)})
-        return path
+                "config": dict(self.cfg), "reason": reason, "snap_no": self.snap_no,
+                "dt_next": self.dt_next, "next_snap_t": self.next_snap_t,
+                "cuts": np.asarray(self.domain.cuts, float),
+                "totals0": json.dumps({"mass": t0["mass"], "momentum": to_host(t0["momentum"]).tolist(),
+                                       "energy": t0["energy"]})})
+        self.log(f"snapshot {w.path.name} ({reason}): {w.n_total} particles, mode {w.mode}, "
+                 f"{w.gb_per_s:.2f} GB/s")
+        self.output_log.append({"file": w.path.name, "t": self.t, "step": self.step_no,
+                                "mode": w.mode, "seconds": w.seconds, "bytes": w.nbytes})
+        return w.path
 
     # -- the run --------------------------------------------------------------------
     def run(self, progress=None) -> dict:
@@ -285,31 +331,49 @@ class Simulation:
         OUTDIR/summary.json). A SimulationFailure writes ``snap_failed.h5`` and a
         summary with the failure, then propagates."""
         cfg = self.cfg
-        self.snapshot()
-        next_snap_t = cfg.snap_dt if cfg.snap_dt > 0 else np.inf
+        if self.step_no == 0:
+            self.snapshot(reason="initial")
         failure = None
-        wall0 = time.perf_counter()
+        wall0 = last_ckpt = time.perf_counter()
         steps0 = self.step_no
+        interrupted = False
         try:
             while self.t < cfg.t_end * (1 - 1e-12):
-                dt = min(self.dt_next, cfg.t_end - self.t)
+                # shorten only a last step that really is shorter: a step of dt_next
+                # that lands within rounding of t_end keeps its dt, so a run stopped
+                # at t_end / 2 takes the same steps as the full run
+                dt = self.dt_next
+                if cfg.t_end - self.t < dt * (1 - 1e-9):
+                    dt = cfg.t_end - self.t
                 self.step(dt)
                 if progress is not None:
                     progress(self.t, self.step_no)
-                if self.t >= next_snap_t * (1 - 1e-12) or (
-                        cfg.snap_steps and self.step_no % cfg.snap_steps == 0):
-                    if self.t < cfg.t_end * (1 - 1e-12):
-                        self.snapshot()
-                    while next_snap_t <= self.t * (1 + 1e-12):
-                        next_snap_t += cfg.snap_dt
+                done = self.t >= cfg.t_end * (1 - 1e-12)
+                if not done and (self.t >= self.next_snap_t * (1 - 1e-12) or (
+                        cfg.snap_steps and self.step_no % cfg.snap_steps == 0)):
+                    self.snapshot()
+                while self.next_snap_t <= self.t * (1 + 1e-12):
+                    self.next_snap_t += cfg.snap_dt
+                # one collective decides for all ranks: 2 = stop signal, 1 = wall-clock
+                # checkpoint due (rank clocks differ; the max keeps them in step)
+                due = 2 if self.stop_signal else int(
+                    cfg.snap_wall > 0 and time.perf_counter() - last_ckpt > 60 * cfg.snap_wall)
+                due = self.comm.allreduce(due, "max")
+                if due and not done:
+                    self.ps.drop_halos()
+                    self.snapshot("snap_restart.h5", reason="signal" if due == 2 else "wall clock")
+                    last_ckpt = time.perf_counter()
+                    if due == 2:
+                        interrupted = True
+                        break
         except SimulationFailure as exc:
             failure = str(exc)
             self.ps.drop_halos()
-            self.snapshot("snap_failed.h5")
+            self.snapshot("snap_failed.h5", reason="failure")
         wall = time.perf_counter() - wall0
         steps = self.step_no - steps0
-        if failure is None:
-            self.snapshot()
+        if failure is None and not interrupted:
+            self.snapshot(reason="final")
         summary = {
             "scene": self.scene.name, "kernel": cfg.kernel, "scheme": cfg.scheme,
             "dim": self.scene.dim, "backend": self.backend.name, "n_ranks": self.comm.size,
@@ -318,9 +382,11 @@ class Simulation:
             "setup_s": self.timers.total.get("setup", 0.0),
             "particle_updates_per_s": self.n_fluid * steps / wall if wall > 0 else None,
             "failed": failure,
-            "metrics": self.metrics() if failure is None else None,
+            "metrics": self.metrics() if failure is None and not interrupted else None,
             "timers_s": {k: v for k, v in self.timers.total.items()},
             "balance_log": self.balance_log,
+            "output_log": self.output_log,
+            "interrupted": interrupted,
             "config": dict(cfg),
         }
         if self.outdir is not None and self.comm.rank == 0:
@@ -352,3 +418,15 @@ def progress_bar(cfg, comm):
             bar.refresh()
 
     return update, bar.close
+
+
+def install_stop_signals(sim) -> None:
+    """SIGTERM and SIGUSR1 (what SLURM sends before a time limit, see jobs/) ask the run
+    to write ``snap_restart.h5`` at the end of the current step and exit 0."""
+    import signal
+
+    def handler(signum, frame):
+        sim.stop_signal = signum
+
+    for sig in (signal.SIGTERM, signal.SIGUSR1):
+        signal.signal(sig, handler)

@@ -9,9 +9,11 @@ Fields (names as in the equations and in the HDF5 snapshots):
     x (n, d) position   v (n, d) velocity   m mass   e specific internal energy
     rho density         p pressure          c sound speed
     id  int64 global particle id, kept through migration
-    kind uint8: FLUID (integrated) or FROZEN (buffer particles: never move, keep their
-         initial rho, p, c, e; they act as a boundary)
-Owned-only results of the right-hand side live in ``dv`` (n_owned, d) and ``de``.
+    kind uint8: FLUID (integrated) or FROZEN (buffer particles keep their initial rho,
+         p, c, e, v; they act as a boundary, drifting with their constant v)
+    dv (n, d), de: the right-hand side of the last evaluation (meaningful for owned
+         particles; part of the integrator's state, so it migrates and is stored in
+         snapshots for bit-identical restarts)
 
 Arrays are numpy here; a GPU backend holds the same names as device arrays.
 """
@@ -25,10 +27,10 @@ FROZEN = 1
 #: per-particle fields and their dtype; vector fields have shape (n, d)
 FIELDS = {
     "x": "vec", "v": "vec", "m": "f8", "e": "f8", "rho": "f8", "p": "f8", "c": "f8",
-    "id": "i8", "kind": "u1",
+    "id": "i8", "kind": "u1", "dv": "vec", "de": "f8",
 }
 #: fields written to snapshots, in this order
-SNAPSHOT_FIELDS = ("x", "v", "m", "rho", "e", "p", "id", "kind")
+SNAPSHOT_FIELDS = ("x", "v", "m", "rho", "e", "p", "id", "kind", "dv", "de")
 
 
 def array_module(a):
@@ -67,8 +69,6 @@ class ParticleSet:
                 raise ValueError(f"field {name!r} has {len(a)} entries, x has {n}")
             setattr(self, name, a)
         self.n_owned = n
-        self.dv = np.zeros((n, dim))
-        self.de = np.zeros(n)
 
     @property
     def xp(self):
@@ -77,15 +77,13 @@ class ParticleSet:
     def to(self, xp) -> None:
         """Move every array to numpy or cupy (``xp``) in place."""
         conv = to_host if xp is np else xp.asarray
-        for name in list(FIELDS) + ["dv", "de"]:
+        for name in FIELDS:
             setattr(self, name, conv(getattr(self, name)))
 
     def host_copy(self) -> "ParticleSet":
         """A numpy ParticleSet of the owned particles (for diagnostics and output)."""
         n = self.n_owned
-        out = ParticleSet(self.dim, **{k: to_host(getattr(self, k)[:n]) for k in FIELDS})
-        out.dv, out.de = to_host(self.dv[:n]), to_host(self.de[:n])
-        return out
+        return ParticleSet(self.dim, **{k: to_host(getattr(self, k)[:n]) for k in FIELDS})
 
     @property
     def n(self) -> int:
@@ -119,10 +117,8 @@ class ParticleSet:
         gone = self.xp.ones(self.n_owned, bool)
         gone[keep] = False
         out = {name: getattr(self, name)[gone] for name in FIELDS}
-        out["dv"], out["de"] = self.dv[gone], self.de[gone]
         for name in FIELDS:
             setattr(self, name, getattr(self, name)[keep])
-        self.dv, self.de = self.dv[keep], self.de[keep]
         self.n_owned = len(self.x)
         return out
 
@@ -131,9 +127,10 @@ class ParticleSet:
         assert self.n == self.n_owned
         xp = self.xp
         for name in FIELDS:
-            setattr(self, name, xp.concatenate([getattr(self, name), arrays[name]]))
-        self.dv = xp.concatenate([self.dv, arrays["dv"].reshape(-1, self.dim)])
-        self.de = xp.concatenate([self.de, arrays["de"]])
+            a = arrays[name]
+            if FIELDS[name] == "vec":
+                a = a.reshape(-1, self.dim)
+            setattr(self, name, xp.concatenate([getattr(self, name), a]))
         self.n_owned = len(self.x)
 
     def subset(self, idx) -> dict:

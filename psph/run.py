@@ -26,6 +26,9 @@ def build_parser():
     p = argparse.ArgumentParser(prog="python -m psph.run",
                                 description="Run a psph scene (SPH gas dynamics).")
     p.add_argument("scene", nargs="?", help="scene name (see --list)")
+    p.add_argument("--restart", metavar="SNAPSHOT",
+                   help="continue the run stored in SNAPSHOT (its scene and config; --set "
+                        "may change keys such as t_end); output goes beside it unless -o")
     p.add_argument("-c", "--config", help="TOML file of flat `key = value` lines")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                    help="override one config key (repeatable)")
@@ -96,22 +99,48 @@ def main(argv=None) -> int:
             if comm.rank == 0:
                 print(list_everything(args.scene))
             return 0
-        if not args.scene:
-            return err("no scene given; allowed: " + ", ".join(sorted(SCENES)))
-        scene_cls = get_scene(args.scene)
-        toml_values = load_toml(args.config) if args.config else {}
-        cfg = resolve(scene_cls, toml_values, parse_set(args.set))
-        outdir = Path(args.outdir or Path("out") / args.scene)
-        if comm.rank == 0:
-            prepare_outdir(outdir, args.overwrite)
+        if args.restart:
+            from .io.snapshot import SnapshotError, decode_attrs, open_snapshot
+            if args.scene or args.config:
+                return err("--restart takes its scene and config from the snapshot; "
+                           "give only --set overrides")
+            try:
+                f, _, _ = open_snapshot(args.restart, deep=True)
+                with f:
+                    attrs = decode_attrs(f)
+            except SnapshotError as exc:
+                return err(f"cannot restart: {exc}")
+            scene_cls = get_scene(str(attrs.get("scene")))
+            cfg = resolve(scene_cls, attrs["config"], parse_set(args.set))
+            outdir = Path(args.outdir) if args.outdir else Path(args.restart).parent
+            if args.outdir and comm.rank == 0:
+                prepare_outdir(outdir, args.overwrite)
+        else:
+            if not args.scene:
+                return err("no scene given; allowed: " + ", ".join(sorted(SCENES)))
+            scene_cls = get_scene(args.scene)
+            toml_values = load_toml(args.config) if args.config else {}
+            cfg = resolve(scene_cls, toml_values, parse_set(args.set))
+            outdir = Path(args.outdir or Path("out") / args.scene)
+            if comm.rank == 0:
+                prepare_outdir(outdir, args.overwrite)
         comm.barrier()
     except ConfigError as exc:
         return err(str(exc))
 
-    from .driver import Simulation, SimulationFailure, progress_bar
+    from .driver import Simulation, SimulationFailure, install_stop_signals, progress_bar
+    from .io.snapshot import SnapshotError
     scene = scene_cls(cfg)
+
+    def log(msg):
+        if comm.rank == 0:
+            print(f"psph: {msg}", file=sys.stderr)
+
     try:
-        sim = Simulation(scene, cfg, comm=comm, backend=args.backend)
+        sim = Simulation(scene, cfg, comm=comm, backend=args.backend, log=log,
+                         restart=args.restart)
+    except SnapshotError as exc:
+        return err(f"cannot restart: {exc}")
     except SimulationFailure as exc:
         if comm.rank == 0:
             print(f"psph: the initial state is not valid: {exc}", file=sys.stderr)
@@ -122,10 +151,11 @@ def main(argv=None) -> int:
         outdir.mkdir(parents=True, exist_ok=True)
     comm.barrier()
     sim.outdir = outdir
-    if comm.rank == 0:
-        print(f"psph: {scene.name} ({scene.dim}D), {cfg.scheme} {cfg.kernel}, "
-              f"{sim.n_total} particles ({sim.n_fluid} fluid), backend {sim.backend.name}, "
-              f"{comm.size} rank(s), t_end = {cfg.t_end:g} -> {outdir}", file=sys.stderr)
+    install_stop_signals(sim)
+    log(f"{scene.name} ({scene.dim}D), {cfg.scheme} {cfg.kernel}, {sim.n_total} particles "
+        f"({sim.n_fluid} fluid), backend {sim.backend.name}, {comm.size} rank(s), "
+        f"t = {sim.t:g} -> {cfg.t_end:g}" + (f" (restart of {args.restart})" if args.restart else "")
+        + f" -> {outdir}")
     update, close = progress_bar(cfg, comm)
     try:
         summary = sim.run(progress=update)
@@ -137,7 +167,11 @@ def main(argv=None) -> int:
         return EXIT_FAILED
     close()
     if comm.rank == 0:
-        print(format_summary(summary), file=sys.stderr)
+        if summary["interrupted"]:
+            print(f"psph: stopped by signal at t = {summary['t']:.6g}; continue with "
+                  f"python -m psph.run --restart {outdir / 'snap_restart.h5'}", file=sys.stderr)
+        else:
+            print(format_summary(summary), file=sys.stderr)
     return 0
 
 

@@ -6,6 +6,8 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 PSPH_EXTRAS=test,mpi bash scripts/setup.sh || exit 1
 PY=.venv/bin/python
+# h5py built with MPI (collective 'mpio' snapshots); the wheel is cached after one build
+bash scripts/install_parallel_h5py.sh $PY || exit 1
 export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.numba_cache}
 status=0
 
@@ -13,7 +15,7 @@ echo "== serial tests"
 $PY -m pytest -q --color=no -p no:cacheprovider tests
 rc=$?; [ $rc -ne 0 ] && { echo "serial tests failed (pytest exit $rc)"; status=1; }
 
-echo "== MPI tests, 2 ranks"
+echo "== MPI tests, 2 ranks (h5py MPI: $($PY -c 'import h5py; print(h5py.get_config().mpi)'))"
 export OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1
 export OMPI_MCA_rmaps_base_oversubscribe=1 NUMBA_NUM_THREADS=1
 # Each rank runs pytest; rank 0's report is kept, the others go to a log.

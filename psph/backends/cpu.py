@@ -182,9 +182,6 @@ class CPUBackend:
         """Stage 'rhs': fill ps.dv, ps.de; return per-particle diagnostics (vsig, and
         S for DF) as arrays over the owned particles."""
         g, cfg, n = self.grid, self.cfg, ps.n_owned
-        if ps.dv.shape[0] != n:
-            ps.dv = np.zeros((n, ps.dim))
-            ps.de = np.zeros(n)
         vsig = np.empty(n)
         srt = g.sorted
         common = (srt(ps.x), srt(ps.v), srt(ps.e), srt(ps.m), srt(ps.rho), srt(ps.p), srt(ps.c),
