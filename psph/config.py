@@ -204,6 +204,11 @@ def resolve(scene_cls, toml_values=None, set_values=None) -> Config:
             if key not in params:
                 raise _unknown(key, params)
             values[key] = params[key].parse(raw)
+    # derived defaults (e.g. H from the particle spacing when the scene's H default is
+    # 0 and no layer set it)
+    values = scene_cls.derive(values)
     cfg = Config(values)
+    if not cfg.H > 0:
+        raise ConfigError(f"H={cfg.H!r} is out of range; allowed: H > 0")
     scene_cls.validate(cfg)
     return cfg

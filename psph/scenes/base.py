@@ -45,6 +45,12 @@ class Scene:
         self.cfg = cfg
 
     @classmethod
+    def derive(cls, values: dict) -> dict:
+        """Fill derived values after the config layers (e.g. H = h_over_dx * dx when the
+        scene's H default is 0 and no layer set H); returns the (new) dict."""
+        return values
+
+    @classmethod
     def validate(cls, cfg) -> None:
         """Raise ConfigError for combinations of values the scene cannot run."""
 
