@@ -123,3 +123,20 @@ def test_ranks_equal_serial_sod(comm, scheme):
     assert any(b["rebalanced"] for b in summary["balance_log"])
 
 
+
+
+def test_ranks_equal_serial_sphere(comm):
+    """The 3D gas sphere (open boundaries, a ball expanding into vacuum) on any rank
+    count equals one rank, matched by id, to 1e-12, with cuts forced to move."""
+    from psph.parallel.comm import SerialComm
+    sets = {"n_particles": "3000", "t_end": "0.05", "rebalance_every": "2",
+            "rebalance_threshold": "1.0", "kernel": "C4O2", "scheme": "KD"}
+    _, summary, par = run_scene("sphere", comm, sets)
+    _, _, ser = run_scene("sphere", SerialComm(), sets)
+    par = gather_by_id(comm, par)
+    ser = {k: v[np.argsort(ser["id"])] for k, v in ser.items()}
+    np.testing.assert_array_equal(par["id"], ser["id"])
+    for k in ("x", "v", "rho", "e", "p"):
+        scale = np.abs(ser[k]).max()
+        np.testing.assert_allclose(par[k], ser[k], rtol=0, atol=1e-12 * scale, err_msg=k)
+    assert summary["steps"] >= 3 and any(b["rebalanced"] for b in summary["balance_log"])
