@@ -139,6 +139,9 @@ class Simulation:
         if migrate:
             with T("migrate"):
                 d.migrate(ps)
+            if self.balance_log and "after" not in self.balance_log[-1]:
+                # first migration after new cuts: how balanced they made the ranks
+                self.balance_log[-1]["after"] = imbalance(self.comm, ps.n_owned)
         else:
             ps.drop_halos()
         with T("halos"):
@@ -241,8 +244,10 @@ class Simulation:
         if moved:
             n = ps.n_owned
             self._set_cuts(global_cuts(self.comm, to_host(ps.x[:n, 0]), np.ones(n), self.comm.size))
-        self.balance_log.append({"step": self.step_no, "t": self.t, "imbalance": before,
-                                 "rebalanced": bool(moved)})
+        entry = {"step": self.step_no, "t": self.t, "imbalance": before, "rebalanced": bool(moved)}
+        if not moved:
+            entry["after"] = before
+        self.balance_log.append(entry)
 
     def _leapfrog(self, dt):
         ps = self.ps

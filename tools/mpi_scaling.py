@@ -53,14 +53,15 @@ def main(argv=None):
         t = s["timers_s"]
         per = lambda k: 1e3 * (t.get(k, 0.0)) / steps  # noqa: E731
         log = s.get("balance_log", [])
-        after = [b["imbalance"] for prev, b in zip(log, log[1:]) if prev["rebalanced"]]
+        after = [b["after"] for b in log if b["rebalanced"] and "after" in b]
         worst = f"{max(after):.3f}" if after else "-"
         print(f"| {r} | {s['wall_s']:.2f} | {s['particle_updates_per_s']:.3g} | "
               f"{t1 / (r * s['wall_s']):.2f} | {per('halos') + per('halos_rho'):.1f} | "
               f"{per('migrate'):.1f} | {per('balance'):.1f} | {per('rhs'):.1f} | {worst} |")
         if args.history and log:
             print("  imbalance history (step: max/mean, * = rebalanced): " + ", ".join(
-                f"{b['step']}: {b['imbalance']:.3f}{'*' if b['rebalanced'] else ''}" for b in log))
+                f"{b['step']}: {b['imbalance']:.3f}" + (f" -> {b['after']:.3f}" if b["rebalanced"] else "")
+                for b in log))
 
 
 if __name__ == "__main__":
