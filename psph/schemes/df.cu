@@ -1,0 +1,119 @@
+// DF: the derivative-free scheme (DESIGN.md section 1), the CUDA version of
+// psph/schemes/df.py (same names, order of operations and comments).
+//
+// Pressure gradient and velocity divergence use the kernel itself and differences,
+// normalised by the neighbour sum without the self term, S_a = rho_a - m_a W_aa:
+//
+//     dv_a/dt = -d sum_{b!=a} m_b (p_a - p_b) r_ab W_ab / (S_a rho_b r^2)
+//               - sum_b m_b Pi_ab grad_a W_ab
+//     de_a/dt = -d (p_a / S_a) sum_{b!=a} (m_b / rho_b) (v_ab . r_ab / r^2) W_ab
+//               + sum_b m_b (Pi_ab v_ab / 2 + Theta_ab r_ab / r) . grad_a W_ab
+//
+// Regularisations (both off when 0): eps_df replaces r^2 by r^2 + eps_df H^2 in the DF
+// denominators; s_floor floors S_a at s_floor * rho_a. DF_MOMENT (df_norm = moment)
+// replaces S_a by the moment sum M_a = rho_a sum_{b!=a} (m_b / rho_b) W_ab r^2 /
+// (r^2 + eps_df H^2). The AV and AC terms use the gradient kernel_f_av (gc_av). A pair
+// at exactly the same position has r_ab = 0 and contributes nothing.
+// Thread t: sorted particle t (see common.cuh); results go to ParticleSet index order[t].
+#include "common.cuh"
+
+extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ order,
+                                  const unsigned char* __restrict__ kind,
+                                  const Vec4* __restrict__ P, const Vec4* __restrict__ V,
+                                  const Vec4* __restrict__ T, const int* __restrict__ scell,
+                                  const int2* __restrict__ ranges, real H, real normw,
+                                  real normf, real w0, real alpha, real beta, real eps,
+                                  real alpha_tc, real eps_df, real s_floor,
+                                  double* __restrict__ dv, double* __restrict__ de,
+                                  double* __restrict__ vsig, double* __restrict__ S)
+{
+    // Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
+    // ``normf`` = sigma / H^(d+2), ``w0`` = W(0). No early return: every lane of a warp
+    // takes part in the neighbour walk.
+    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
+    const i64 i = t < n ? order[t] : n_owned;
+    const bool owned = i < n_owned;
+    const bool active = owned && kind[i] != FROZEN;
+    const Vec4 pa = owned ? P[t] : Vec4{};
+    const Vec4 va = owned ? V[t] : Vec4{};
+    const Vec4 ta = owned ? T[t] : Vec4{};   // rho, p, c, p / rho^2
+    real Sa = ta.x - pa.w * w0;
+    const real H2 = H * H;
+    const real inv_H = R(1.0) / H;
+    const real soft = eps_df * H2;
+    real g0 = R(0.0);    // sum m_b (p_a - p_b) r_ab W / (rho_b r^2)
+    real g1 = R(0.0);
+    real g2 = R(0.0);
+    real a0 = R(0.0);    // AV: -sum m_b Pi grad W
+    real a1 = R(0.0);
+    real a2 = R(0.0);
+    real div = R(0.0);   // sum (m_b / rho_b) (v_ab . r_ab / r^2) W
+    real msum = R(0.0);  // sum (m_b / rho_b) W r^2 / (r^2 + eps_df H^2), for DF_MOMENT
+    real heat = R(0.0);
+    real vmax = ta.z;
+    const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
+    for_each_neighbour<false>(active, t, pa, P, rr, H2,
+        [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
+            const Vec4 vb = V[j];
+            const Vec4 tb = T[j];
+            real vr = dx0 * (va.x - vb.x);
+            if (DIM > 1)
+                vr += dx1 * (va.y - vb.y);
+            if (DIM > 2)
+                vr += dx2 * (va.z - vb.z);
+            const real r = psqrt(r2);
+            const real q = r * inv_H;
+            const real wr = kernel_w(q) * normw / (tb.x * (r2 + soft));
+            const real gp = pb.w * (ta.y - tb.y) * wr;
+            g0 += gp * dx0;
+            g1 += gp * dx1;
+            g2 += gp * dx2;
+            div += pb.w * vr * wr;
+            msum += pb.w * wr * r2;
+#if USE_AV || USE_AC
+            const real f = kernel_f_av(q) * normf;
+            const real rhobar = R(0.5) * (ta.x + tb.x);
+            real h = R(0.0);
+#if USE_AV
+            const real pi_ab = viscosity_pi(vr, r2, H, eps, alpha, beta, R(0.5) * (ta.z + tb.z),
+                                            rhobar);
+            const real coef = pb.w * pi_ab * f;
+            a0 -= coef * dx0;
+            a1 -= coef * dx1;
+            a2 -= coef * dx2;
+            h += R(0.5) * pi_ab * vr * f;
+#endif
+#if USE_AC
+            h += conductivity_theta(alpha_tc, ta.y, tb.y, va.w, vb.w, rhobar) * f * r;
+#endif
+            heat += pb.w * h;
+#endif
+            const real w = ta.z + tb.z - R(3.0) * pmin(R(0.0), vr / r);
+            if (w > vmax)
+                vmax = w;
+        });
+    if (!owned)
+        return;
+    if (!active) {  // FROZEN: S = rho - m W(0) only
+        S[i] = (double)Sa;
+        for (int a = 0; a < DIM; ++a)
+            dv[i * DIM + a] = 0.0;
+        de[i] = 0.0;
+        vsig[i] = 0.0;
+        return;
+    }
+#if DF_MOMENT
+    Sa = ta.x * msum;
+#endif
+    if (s_floor > R(0.0) && Sa < s_floor * ta.x)
+        Sa = s_floor * ta.x;
+    S[i] = (double)Sa;
+    const real fac = R(DIM) / Sa;
+    dv[i * DIM] = (double)(-fac * g0 + a0);
+    if (DIM > 1)
+        dv[i * DIM + (DIM > 1 ? 1 : 0)] = (double)(-fac * g1 + a1);
+    if (DIM > 2)
+        dv[i * DIM + (DIM > 2 ? 2 : 0)] = (double)(-fac * g2 + a2);
+    de[i] = (double)(-fac * ta.y * div + heat);
+    vsig[i] = (double)vmax;
+}

@@ -1,0 +1,92 @@
+// KD: the classic kernel-derivative SPH equations (DESIGN.md section 1), the CUDA
+// version of psph/schemes/kd.py (same names, order of operations and comments).
+//
+//     dv_a/dt = -sum_b m_b (p_a/rho_a^2 + p_b/rho_b^2 + Pi_ab) grad_a W_ab
+//     de_a/dt = (p_a/rho_a^2) sum_b m_b v_ab . grad_a W_ab
+//               + sum_b m_b (Pi_ab v_ab / 2 + Theta_ab r_ab / r) . grad_a W_ab
+//
+// with grad_a W_ab = f(r) r_ab, f = dW/dr / r, r_ab = r_a - r_b, v_ab = v_a - v_b.
+// Thread t: sorted particle t (see common.cuh); results go to ParticleSet index order[t].
+// The velocity and thermodynamic records of b are read only for pairs inside H (the
+// order of the vr sum is the numba loop's, it is only formed later).
+#include "common.cuh"
+
+extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ order,
+                                  const unsigned char* __restrict__ kind,
+                                  const Vec4* __restrict__ P, const Vec4* __restrict__ V,
+                                  const Vec4* __restrict__ T, const int* __restrict__ scell,
+                                  const int2* __restrict__ ranges, real H, real normf,
+                                  real alpha, real beta, real eps, real alpha_tc,
+                                  double* __restrict__ dv, double* __restrict__ de,
+                                  double* __restrict__ vsig)
+{
+    // Fill dv, de and the signal speed vsig of owned FLUID particles (0 for FROZEN).
+    // ``normf`` = sigma / H^(d+2). With OWN_AV the AV and AC terms use the kernel
+    // gradient kernel_f_av (the positive base kernel CkO2). No early return: every lane of a warp takes part in
+    // the neighbour walk.
+    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
+    const i64 i = t < n ? order[t] : n_owned;
+    const bool owned = i < n_owned;
+    const bool active = owned && kind[i] != FROZEN;
+    const real H2 = H * H;
+    const real inv_H = R(1.0) / H;
+    const Vec4 pa = active ? P[t] : Vec4{};
+    const Vec4 va = active ? V[t] : Vec4{};
+    const Vec4 ta = active ? T[t] : Vec4{};   // rho, p, c, p / rho^2
+    const real pa_rho2 = ta.w;
+    real acc0 = R(0.0);
+    real acc1 = R(0.0);
+    real acc2 = R(0.0);
+    real work_p = R(0.0);   // sum_b m_b v_ab . grad W
+    real heat = R(0.0);     // AV and AC heating
+    real vmax = ta.z;
+    const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
+    for_each_neighbour<false>(active, t, pa, P, rr, H2,
+        [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
+            const Vec4 vb = V[j];
+            const Vec4 tb = T[j];
+            real vr = dx0 * (va.x - vb.x);
+            if (DIM > 1)
+                vr += dx1 * (va.y - vb.y);
+            if (DIM > 2)
+                vr += dx2 * (va.z - vb.z);
+            const real r = psqrt(r2);
+            const real f = kernel_f(r * inv_H) * normf;
+            const real rhobar = R(0.5) * (ta.x + tb.x);
+            real pi_ab = R(0.0);
+#if USE_AV
+            pi_ab = viscosity_pi(vr, r2, H, eps, alpha, beta, R(0.5) * (ta.z + tb.z), rhobar);
+#endif
+#if OWN_AV
+            const real fa = kernel_f_av(r * inv_H) * normf;
+#else
+            const real fa = f;
+#endif
+            const real coef = pb.w * ((pa_rho2 + tb.w) * f + pi_ab * fa);
+            acc0 -= coef * dx0;
+            acc1 -= coef * dx1;
+            acc2 -= coef * dx2;
+            work_p += pb.w * vr * f;
+            // v_ab . grad W = f vr ;  (r_ab / r) . grad W = f r
+            real h = R(0.5) * pi_ab * vr * fa;
+#if USE_AC
+            h += conductivity_theta(alpha_tc, ta.y, tb.y, va.w, vb.w, rhobar) * fa * r;
+#endif
+            heat += pb.w * h;
+            const real w = ta.z + tb.z - R(3.0) * pmin(R(0.0), vr / r);
+            if (w > vmax)
+                vmax = w;
+        });
+    if (!owned)
+        return;
+    if (!active) {  // FROZEN
+        acc0 = acc1 = acc2 = work_p = heat = vmax = R(0.0);
+    }
+    dv[i * DIM] = (double)acc0;
+    if (DIM > 1)
+        dv[i * DIM + (DIM > 1 ? 1 : 0)] = (double)acc1;
+    if (DIM > 2)
+        dv[i * DIM + (DIM > 2 ? 2 : 0)] = (double)acc2;
+    de[i] = (double)(pa_rho2 * work_p + heat);
+    vsig[i] = (double)vmax;
+}

@@ -1,0 +1,343 @@
+"""The CUDA backend.
+
+(a) Without a GPU: every specialisation of the CUDA sources compiles with NVRTC for
+    sm_90 (a subset that covers every kernel, dimension, scheme, AV/AC switch and float
+    type). NVRTC missing: skip locally, FAIL where the environment variable CI is set.
+(b) With a GPU (skipped cleanly otherwise): on random particle sets with periodic halos
+    and frozen particles, density, EOS and both right-hand sides (AV and AC on) agree
+    with the numba backend, for every kernel, scheme and dimension:
+      float64: max |gpu - cpu| / max |cpu| < 1e-12 per field (the differences are the
+               compiler's fused multiply-adds, which numba does not use, and, with the
+               default grid of cells H / 2, the order of the sums); bit-identical with
+               nsub=1, fmad=False;
+      float32: the tolerances FLOAT32_TOL below, a few times the errors measured on an
+               H100 (tools/NOTES.md, "GPU backend").
+    The grid works, with O(N) memory, for a set with two particles far away.
+Measured errors are written to $PSPH_GPU_REPORT (JSON) when that variable is set.
+"""
+import copy
+import json
+import os
+
+import numpy as np
+import pytest
+
+cupy = pytest.importorskip("cupy")
+
+from psph.backends import gpu  # noqa: E402
+from psph.backends.cpu import CPUBackend  # noqa: E402
+from psph.kernels import KERNELS, get_kernel  # noqa: E402
+from psph.parallel.comm import SerialComm  # noqa: E402
+from psph.parallel.domain import Domain  # noqa: E402
+from psph.particles import FROZEN, ParticleSet  # noqa: E402
+
+from helpers import make_cfg  # noqa: E402
+
+SCHEMES = ("KD", "DF")
+FIELDS_DENSITY = ("rho", "p", "c")
+FLOAT64_TOL = 1e-12
+# float32 vs the float64 numba backend, max |gpu - cpu| / max |cpu| per field (DF: dv
+# and de times S_a, see _run_both). Measured on an H100 (tools/NOTES.md, run 3):
+# density, p, c <= 2.3e-6, vsig <= 9.3e-7, S <= 1e-7, KD dv, de <= 5.6e-6; DF dv, de
+# <= 6e-6 in 3D, 5e-5 in 2D and 2.0e-3 in 1D: DF's weights W / r^2 amplify the float32
+# rounding of the positions (about 6e-8 of the box) for close pairs (r << H), which
+# the random 1D set has.
+_F32 = {"rho": 1e-5, "p": 1e-5, "c": 1e-5, "vsig": 5e-6, "S": 1e-6}
+FLOAT32_TOL = {"KD": {**_F32, "dv": 3e-5, "de": 3e-5},
+               "DF": {**_F32, "dv": 1e-2, "de": 1e-2}}
+REPORT = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _report():
+    yield
+    path = os.environ.get("PSPH_GPU_REPORT")
+    if path and REPORT:
+        with open(path, "w") as fh:
+            json.dump(REPORT, fh, indent=1, sort_keys=True)
+
+
+# -- (a) NVRTC, no device needed ----------------------------------------------------------
+def _need_nvrtc():
+    try:
+        return gpu.nvrtc_version()
+    except Exception as exc:  # CuPy without libnvrtc raises on first use
+        msg = f"NVRTC not usable: {type(exc).__name__}: {exc}"
+        if os.environ.get("CI"):
+            pytest.fail(msg + " (CI is set: install nvidia-cuda-nvrtc-cu12)")
+        pytest.skip(msg)
+
+
+def _compile_cases(dim, scheme):
+    """Per dimension and scheme: three kernels (a Latin square over base and order, so
+    the three dimensions together cover all nine) with AV and AC on, float64; then, with
+    the first of them, the other AV/AC switches in float64 and on/on, off/off in float32.
+    With CONFIG_CASES and the grid variants about 70 modules: 20-30 s on two cores."""
+    kernels = [f"{base}O{2 * ((i + dim) % 3) + 2}" for i, base in enumerate(("C2", "C4", "C6"))]
+    cases = [(k, True, True, "float64") for k in kernels]
+    cases += [(kernels[0], av, ac, "float64") for av, ac in ((True, False), (False, True),
+                                                            (False, False))]
+    cases += [(kernels[0], True, True, "float32"), (kernels[0], False, False, "float32")]
+    return cases
+
+
+CONFIG_CASES = [dict(av_kernel="base"), dict(df_norm="moment"),
+                dict(av_kernel="base", df_norm="moment")]
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_nvrtc_compiles(dim, scheme):
+    _need_nvrtc()
+    for kernel, av, ac, dt in _compile_cases(dim, scheme):
+        srcs = gpu.compile_sources(dim, kernel, scheme, av, ac, dt, arch="sm_90")
+        assert set(srcs) == {"grid", "density", "rhs"}
+        assert f"#define DIM {dim}" in srcs["rhs"]
+    # the other grid and neighbour-walk variants, the av_kernel / df_norm options
+    gpu.compile_sources(dim, "C4O4", scheme, True, True, "float64", arch="sm_90", nsub=1,
+                        compact=True)
+    for over in CONFIG_CASES if scheme == "DF" else CONFIG_CASES[:1]:
+        gpu.compile_sources(dim, "C6O6", scheme, True, True, "float64", arch="sm_90", **over)
+
+
+def test_every_kernel_dim_scheme_is_compiled():
+    seen = {(s, k) for d in (1, 2, 3) for s in SCHEMES for k, *_ in _compile_cases(d, s)}
+    assert len(seen) == 2 * 9
+    flags = {(av, ac, dt) for d in (1, 2, 3) for s in SCHEMES for _, av, ac, dt in _compile_cases(d, s)}
+    assert len(flags) == 6
+
+
+def test_sources_take_coefficients_from_kernels():
+    k = get_kernel("C6O6", 3)
+    n, _, qc, gc = k.packed()
+    src = gpu.build_sources(3, "C6O6", "DF", True, True)["rhs"]
+    assert f"#define KERNEL_N {n}" in src
+    assert f"R({float(qc[-1])!r})" in src and f"R({float(gc[0])!r})" in src
+
+
+def test_compile_error_carries_the_log():
+    _need_nvrtc()
+    with pytest.raises(gpu.NVRTCCompileError, match="error"):
+        gpu._nvrtc_compile("extern \"C\" __global__ void k() { undefined_thing(); }", "bad.cu",
+                           ("--gpu-architecture=sm_90",))
+
+
+# -- (b) on a GPU ---------------------------------------------------------------------------
+def _has_gpu():
+    try:
+        return bool(cupy.cuda.is_available())
+    except Exception:
+        return False
+
+
+def needs_gpu(test):
+    """Marker ``gpu`` (pyproject) and a clean skip without a device."""
+    return pytest.mark.gpu(pytest.mark.skipif(not _has_gpu(), reason="needs a CUDA device")(test))
+
+# random sets: (n, H) per dimension, about 40 / 50 / 70 neighbours
+CLOUDS = {1: (400, 0.05), 2: (1500, 0.1), 3: (3000, 0.18)}
+
+
+def random_set(dim, seed):
+    """Uniform random positions in the periodic unit box, random v, m, e; 5% of the
+    particles FROZEN; halos from the domain (periodic images)."""
+    n, H = CLOUDS[dim]
+    rng = np.random.default_rng(seed)
+    ps = ParticleSet(dim, x=rng.uniform(0, 1, (n, dim)), v=rng.normal(0, 0.5, (n, dim)),
+                     m=rng.uniform(0.5, 1.5, n) / n, e=rng.uniform(1.0, 3.0, n))
+    frozen = rng.uniform(size=n) < 0.05
+    ps.kind[frozen] = FROZEN
+    ps.rho[:] = rng.uniform(0.8, 1.2, n)  # frozen particles keep theirs
+    dom = Domain(SerialComm(), dim, np.zeros(dim), np.ones(dim), (True,) * dim, H)
+    dom.exchange_halos(ps)
+    return ps, dom, H
+
+
+def _rel(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    assert np.isfinite(b).all()
+    scale = np.abs(b).max()
+    return float(np.abs(a - b).max() / scale) if scale > 0 else float(np.abs(a).max())
+
+
+def _run_both(dim, kernel, scheme, seed, ps_dom=None, cfg_over=None, **opts):
+    """CPU and GPU (options ``opts``) on copies of one set: density + eos compared on
+    their own; the rhs compared on identical inputs (the CPU's rho, p, c, halos
+    refreshed). Errors are max |gpu - cpu| / max |cpu| per field. DF divides its sums by
+    S_a, which with the order-4 and -6 kernels comes near 0 for a few particles of a
+    random set, and 1/S_a then amplifies the rounding of S_a (seen: 7.6e-13 in 3D
+    C4O6, 4e-16 with C2O2): dv and de of DF are compared as S_a dv and S_a de (the
+    sums before that division); the plain errors are reported as dv_plain, de_plain."""
+    ps0, dom, H = ps_dom or random_set(dim, seed)
+    cfg = make_cfg(kernel=kernel, scheme=scheme, H=H, av=True, ac=True, alpha=1.0,
+                   alpha_tc=0.5, **(cfg_over or {}))
+    k = get_kernel(kernel, dim)
+    cpu = CPUBackend(k, cfg)
+    dev = gpu.GPUBackend(k, cfg, **opts)
+    pc, pg = copy.deepcopy(ps0), copy.deepcopy(ps0)
+    for b, ps in ((cpu, pc), (dev, pg)):
+        b.neighbours(ps)
+        b.density(ps)
+        b.eos(ps)
+    err = {f: _rel(getattr(pg, f)[: pg.n_owned], getattr(pc, f)[: pc.n_owned])
+           for f in FIELDS_DENSITY}
+    dom.update_halos(pc, ("rho", "p", "c"))
+    for f in ("rho", "p", "c"):
+        getattr(pg, f)[:] = getattr(pc, f)
+    dc, dg = cpu.rhs(pc), dev.rhs(pg)
+    assert set(dg) == set(dc)
+    for f in dc:
+        err[f] = _rel(dg[f], dc[f])
+    n = pc.n_owned
+    gdv, cdv, gde, cde = pg.dv[:n], pc.dv[:n], pg.de[:n], pc.de[:n]
+    err["dv_plain"] = _rel(gdv, cdv)
+    err["de_plain"] = _rel(gde, cde)
+    if scheme == "DF":
+        err["dv"] = _rel(gdv * dg["S"][:, None], cdv * dc["S"][:, None])
+        err["de"] = _rel(gde * dg["S"], cde * dc["S"])
+    else:
+        err["dv"], err["de"] = err["dv_plain"], err["de_plain"]
+    return err, cpu, dev, pc
+
+
+def _checked(err, tol):
+    return {f: v for f, v in err.items() if not f.endswith("_plain") and not v < tol.get(f, 0)}
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_float64_matches_numba(dim, scheme):
+    """Default options (nsub = 2, fused multiply-adds), every kernel."""
+    worst = {}
+    for i, kernel in enumerate(KERNELS):
+        err, *_ = _run_both(dim, kernel, scheme, seed=100 * dim + i)
+        REPORT[f"float64 {dim}D {scheme} {kernel}"] = err
+        for f, v in err.items():
+            worst[f] = max(worst.get(f, 0.0), v)
+        bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
+        assert not bad, (kernel, bad)
+    REPORT[f"float64 {dim}D {scheme} worst"] = worst
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_bitwise_with_cpu_order(dim, scheme):
+    """nsub = 1 (the numba grid, so the same summation order) and no fused multiply-add:
+    every operation is the numba loop's, and the results are bit-identical."""
+    for kernel in ("C2O2", "C4O6", "C6O4"):
+        err, *_ = _run_both(dim, kernel, scheme, seed=30 + dim, nsub=1, fmad=False)
+        REPORT[f"bitwise {dim}D {scheme} {kernel}"] = err
+        assert max(err.values()) == 0.0, (kernel, err)
+
+
+VARIANTS = {
+    "cpu grid": dict(nsub=1),
+    "compact walk": dict(compact=True),
+    "cpu grid, compact walk": dict(nsub=1, compact=True),
+    "maxrreg 80": dict(maxrreg=80),
+}
+
+
+@needs_gpu
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_variants_match_numba(variant, dim):
+    """The other grid and neighbour-walk variants give the same sums to rounding."""
+    for scheme in SCHEMES:
+        err, *_ = _run_both(dim, "C6O4", scheme, seed=9, **VARIANTS[variant])
+        REPORT[f"{variant} {dim}D {scheme}"] = err
+        bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
+        assert not bad, (scheme, bad)
+
+
+CONFIG_OPTIONS = {
+    "KD av_kernel=base": ("KD", dict(av_kernel="base")),
+    "DF av_kernel=base": ("DF", dict(av_kernel="base")),
+    "DF df_norm=moment eps_df s_floor": ("DF", dict(df_norm="moment", eps_df=0.01,
+                                                    s_floor=0.5)),
+    "DF eps_df s_floor": ("DF", dict(eps_df=0.05, s_floor=0.5)),
+}
+
+
+@needs_gpu
+@pytest.mark.parametrize("option", list(CONFIG_OPTIONS))
+@pytest.mark.parametrize("dim", [1, 3])
+def test_config_options_match_numba(option, dim):
+    """av_kernel = base, df_norm = moment and the DF regularisations, high-order kernel."""
+    scheme, over = CONFIG_OPTIONS[option]
+    err, *_ = _run_both(dim, "C4O6", scheme, seed=13, cfg_over=over)
+    REPORT[f"{option} {dim}D"] = err
+    bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
+    assert not bad, bad
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_float32_within_tolerance(dim, scheme):
+    tol = FLOAT32_TOL[scheme]
+    for kernel in ("C2O2", "C4O4", "C6O6"):
+        err, *_ = _run_both(dim, kernel, scheme, seed=7 * dim, dtype="float32")
+        REPORT[f"float32 {dim}D {scheme} {kernel}"] = err
+        bad = _checked(err, tol)
+        assert not bad, (kernel, bad)
+
+
+@needs_gpu
+def test_cupy_arrays_stay_on_device():
+    """A ParticleSet holding cupy arrays: results land in its cupy arrays, equal to the
+    numpy path."""
+    ps0, dom, H = random_set(3, seed=11)
+    cfg = make_cfg(kernel="C4O4", scheme="DF", H=H)
+    dev = gpu.GPUBackend(get_kernel("C4O4", 3), cfg)
+    ph, pd = copy.deepcopy(ps0), copy.deepcopy(ps0)
+    pd.to(cupy)
+    out = {}
+    for ps in (ph, pd):
+        dev.neighbours(ps)
+        dev.density(ps)
+        dev.eos(ps)
+        out[id(ps)] = dev.rhs(ps)
+    assert isinstance(pd.dv, cupy.ndarray) and isinstance(out[id(pd)]["S"], cupy.ndarray)
+    np.testing.assert_array_equal(cupy.asnumpy(pd.rho), ph.rho)
+    np.testing.assert_array_equal(cupy.asnumpy(pd.dv), ph.dv)
+    np.testing.assert_array_equal(cupy.asnumpy(out[id(pd)]["vsig"]), out[id(ph)]["vsig"])
+
+
+@needs_gpu
+def test_grid_with_a_particle_far_away():
+    """Two particles (a pair within H) 1e4 away on every axis: the bounding box holds
+    1e15 cells of size H (int64 keys), the grid only O(N) entries, and the results
+    still match the numba backend."""
+    dim, n, H = 3, 2000, 0.1
+    rng = np.random.default_rng(2)
+    x = rng.uniform(0, 1, (n, dim))
+    x[-2] = 1e4
+    x[-1] = 1e4 + 0.03
+    ps = ParticleSet(dim, x=x, v=rng.normal(0, 0.5, (n, dim)), m=np.full(n, 1.0 / n),
+                     e=rng.uniform(1.0, 3.0, n))
+    dom = Domain(SerialComm(), dim, np.full(dim, -np.inf), np.full(dim, np.inf), (False,) * dim, H)
+    dom.exchange_halos(ps)
+    err, cpu, dev, pc = _run_both(dim, "C4O4", "DF", 0, ps_dom=(ps, dom, H))
+    assert not _checked(err, dict.fromkeys(err, FLOAT64_TOL)), err
+    g = dev.grid
+    assert g.n_cells <= n and g.ranges.shape == (g.n_cells, dev.nrows, 2)
+    # order (int64), cell number (int32) per particle, 2 int32 per row of occupied cells
+    assert g.ranges.nbytes + g.scell.nbytes + g.order.nbytes <= (12 + 8 * dev.nrows) * n
+    k = get_kernel("C4O4", 3)
+    assert pc.rho[n - 1] == pytest.approx((k.w0(H) + k.w(0.03 * 3 ** 0.5, H)) / n)
+    assert dev.grid.mean_neighbours(pc) == cpu.grid.mean_neighbours(pc, H)
+    REPORT["far particle 3D DF C4O4"] = err
+
+
+@needs_gpu
+def test_mean_neighbours_matches_cpu():
+    ps0, dom, H = random_set(2, seed=3)
+    cfg = make_cfg(kernel="C4O4", scheme="KD", H=H)
+    k = get_kernel("C4O4", 2)
+    cpu, dev = CPUBackend(k, cfg), gpu.GPUBackend(k, cfg)
+    cpu.neighbours(ps0)
+    dev.neighbours(ps0)
+    assert dev.grid.mean_neighbours(ps0) == cpu.grid.mean_neighbours(ps0, H)
