@@ -72,6 +72,8 @@ class Simulation:
         self.timers = Timers()
         self.kernel = get_kernel(cfg.kernel, scene.dim)
         self.scheme = SCHEMES[cfg.scheme]
+        if backend in ("gpu", "auto"):
+            self._pick_device(backend)
         self.backend = make_backend(backend, self.kernel, cfg)
         lo, hi, periodic = scene.box()
         self.domain = Domain(self.comm, scene.dim, lo, hi, periodic, cfg.H)
@@ -101,6 +103,21 @@ class Simulation:
             with self.timers("setup"):
                 self.evaluate(migrate=True)
             self.totals0 = self.totals()
+
+    def _pick_device(self, backend):
+        """GPU ranks use device (node-local rank mod device count); halo buffers go
+        through host memory unless the MPI library is CUDA-aware (logged)."""
+        from .backends import gpu_available
+        if not gpu_available():
+            return
+        import cupy
+        from .parallel.comm import cuda_aware_mpi, node_local_rank
+        dev = node_local_rank() % cupy.cuda.runtime.getDeviceCount()
+        cupy.cuda.Device(dev).use()
+        if self.comm.rank == 0:
+            staging = "CUDA-aware MPI" if cuda_aware_mpi() else "host staging"
+            self.log(f"GPU: rank 0 on device {dev} of {cupy.cuda.runtime.getDeviceCount()}; "
+                     f"halo exchange by {staging}")
 
     def _set_cuts(self, cuts):
         if self.domain.periodic[0]:

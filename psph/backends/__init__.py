@@ -18,7 +18,8 @@ def gpu_available() -> bool:
 
 
 def make_backend(name: str, kernel, cfg):
-    """The backend ``name`` (auto, cpu or gpu) for this kernel and config."""
+    """The backend ``name`` (auto, cpu or gpu) for this kernel and config; ``auto`` takes
+    the GPU when CuPy sees one."""
     if name not in BACKENDS:
         raise ValueError(f"unknown backend {name!r}; allowed: {', '.join(BACKENDS)}")
     if name == "auto":

@@ -106,6 +106,29 @@ class MPIComm:
         self.comm.Abort(code)
 
 
+def node_local_rank() -> int:
+    """This process's rank among the ranks on its node, from the launcher's environment
+    (Open MPI, MPICH/PMI, SLURM); 0 without a launcher. GPU ranks pick their device by it."""
+    for k in ("OMPI_COMM_WORLD_LOCAL_RANK", "MPI_LOCALRANKID", "PMI_LOCAL_RANK",
+              "SLURM_LOCALID", "LOCAL_RANK"):
+        if k in os.environ:
+            try:
+                return int(os.environ[k])
+            except ValueError:
+                pass
+    return 0
+
+
+def cuda_aware_mpi() -> bool:
+    """True when the MPI library reports CUDA support (Open MPI's MPIX extension through
+    mpi4py); device buffers are staged through host memory otherwise."""
+    try:
+        from mpi4py import MPI
+        return bool(MPI.Query_cuda_support())
+    except Exception:  # older mpi4py / MPI, or no MPI: assume not
+        return False
+
+
 def _launched_by_mpi() -> bool:
     env = os.environ
     return any(k in env for k in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMI_RANK",
