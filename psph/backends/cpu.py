@@ -138,6 +138,7 @@ class CPUBackend:
     """numba backend. Stage methods read and write a ParticleSet in place."""
 
     name = "cpu"
+    xp = np  # particles stay numpy arrays
 
     def __init__(self, kernel, cfg):
         self.kernel = kernel

@@ -282,6 +282,7 @@ class GPUBackend:
         import cupy
 
         self.cp = cupy
+        self.xp = cupy  # the driver keeps the particles on the device as cupy arrays
         self.kernel = kernel
         self.cfg = cfg
         self.H = cfg.H
