@@ -20,6 +20,7 @@ SECTIONS = [
     ("DF regularisation: df_norm = moment, eps_df = 0.01", "sod_df_reg_df_norm_moment_eps_df_0.01.md"),
     ("DF regularisation: df_norm = moment, eps_df = 0.05", "sod_df_reg_df_norm_moment_eps_df_0.05.md"),
     ("DF with av_kernel = base", "sod_df_reg_av_kernel_base.md"),
+    ("Stability suite: hard cases x kernels x schemes", "stability.md"),
 ]
 
 
