@@ -140,3 +140,42 @@ def test_ranks_equal_serial_sphere(comm):
         scale = np.abs(ser[k]).max()
         np.testing.assert_allclose(par[k], ser[k], rtol=0, atol=1e-12 * scale, err_msg=k)
     assert summary["steps"] >= 3 and any(b["rebalanced"] for b in summary["balance_log"])
+
+
+def test_ranks_equal_restart_bit_identical(comm, tmp_path_factory):
+    """On the same rank count, a run stopped half-way and restarted from its snapshot
+    gives bit-identical particles; the whole run on one rank agrees to rounding."""
+    from psph.driver import Simulation
+    from psph.config import resolve
+    from psph.io.snapshot import read_snapshot
+    from psph.parallel.comm import SerialComm
+    from psph.scenes import get_scene
+    base = comm.bcast(str(tmp_path_factory.mktemp("restart")) if comm.rank == 0 else None)
+    cls = get_scene("sod")
+    sets = {"progress": "false", "scheme": "KD", "n_sph": "500", "H": "0.06", "dt": "4e-4",
+            "rebalance_every": "5", "rebalance_threshold": "1.0"}
+
+    def run(outdir, t_end, restart=None, c=comm):
+        cfg = resolve(cls, {}, {**sets, "t_end": str(t_end)})
+        sim = Simulation(cls(cfg), cfg, comm=c, restart=restart)
+        sim.outdir = __import__("pathlib").Path(outdir)
+        if c.rank == 0:
+            sim.outdir.mkdir(parents=True, exist_ok=True)
+        c.barrier()
+        sim.run()
+
+    run(f"{base}/full", 0.016)
+    run(f"{base}/half", 0.008)
+    run(f"{base}/half", 0.016, restart=f"{base}/half/snap_0001.h5")
+    if comm.rank == 0:
+        run(f"{base}/serial", 0.016, c=SerialComm())
+    comm.barrier()
+    a = read_snapshot(f"{base}/full/snap_0001.h5")
+    b = read_snapshot(f"{base}/half/snap_0002.h5")
+    s = read_snapshot(f"{base}/serial/snap_0001.h5")
+    oa, ob, os_ = (np.argsort(x["id"]) for x in (a, b, s))
+    for k in ("x", "v", "e", "rho", "p", "dv", "de", "id"):
+        np.testing.assert_array_equal(a[k][oa], b[k][ob], err_msg=k)
+        scale = np.abs(s[k]).max()
+        np.testing.assert_allclose(a[k][oa], s[k][os_], rtol=0, atol=1e-12 * max(scale, 1e-300),
+                                   err_msg=k)
