@@ -59,7 +59,9 @@ class Domain:
 
     def set_cuts(self, cuts):
         cuts = np.array(cuts, float)
-        if len(cuts) != self.comm.size + 1 or np.any(np.diff(cuts) < 0):
+        with np.errstate(invalid="ignore"):  # -inf/inf ends: inf - inf is nan, not < 0
+            decreasing = np.any(np.diff(cuts) < 0)
+        if len(cuts) != self.comm.size + 1 or decreasing:
             raise ValueError(f"cuts must be {self.comm.size + 1} non-decreasing values")
         if not self.periodic[0]:
             cuts[0], cuts[-1] = -np.inf, np.inf
