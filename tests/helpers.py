@@ -7,7 +7,6 @@ from psph.config import RUN_PARAMS, Config
 from psph.kernels import get_kernel
 from psph.parallel.comm import SerialComm
 from psph.parallel.domain import Domain
-from psph.particles import ParticleSet
 
 
 def make_cfg(**over):

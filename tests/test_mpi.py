@@ -105,6 +105,17 @@ def gather_by_id(comm, fields):
     return {k: v[order] for k, v in out.items()}
 
 
+def assert_same_particles(comm, par, ser):
+    """The particles of all ranks (par) equal the serial ones (ser), matched by id, to
+    1e-12 of each field's largest value."""
+    par = gather_by_id(comm, par)
+    ser = {k: v[np.argsort(ser["id"])] for k, v in ser.items()}
+    np.testing.assert_array_equal(par["id"], ser["id"])
+    for k in ("x", "v", "rho", "e", "p"):
+        scale = np.abs(ser[k]).max()
+        np.testing.assert_allclose(par[k], ser[k], rtol=0, atol=1e-12 * scale, err_msg=k)
+
+
 @pytest.mark.parametrize("scheme", ["KD", "DF"])
 def test_ranks_equal_serial_sod(comm, scheme):
     """Any rank count gives the particles of one rank, matched by id, to 1e-12, with
@@ -114,12 +125,7 @@ def test_ranks_equal_serial_sod(comm, scheme):
             "rebalance_threshold": "1.0"}
     sim, summary, par = run_scene("sod", comm, sets)
     _, _, ser = run_scene("sod", SerialComm(), sets)
-    par = gather_by_id(comm, par)
-    ser = {k: v[np.argsort(ser["id"])] for k, v in ser.items()}
-    np.testing.assert_array_equal(par["id"], ser["id"])
-    for k in ("x", "v", "rho", "e", "p"):
-        scale = np.abs(ser[k]).max()
-        np.testing.assert_allclose(par[k], ser[k], rtol=0, atol=1e-12 * scale, err_msg=k)
+    assert_same_particles(comm, par, ser)
     assert any(b["rebalanced"] for b in summary["balance_log"])
 
 
@@ -133,12 +139,7 @@ def test_ranks_equal_serial_sphere(comm):
             "rebalance_threshold": "1.0", "kernel": "C4O2", "scheme": "KD"}
     _, summary, par = run_scene("sphere", comm, sets)
     _, _, ser = run_scene("sphere", SerialComm(), sets)
-    par = gather_by_id(comm, par)
-    ser = {k: v[np.argsort(ser["id"])] for k, v in ser.items()}
-    np.testing.assert_array_equal(par["id"], ser["id"])
-    for k in ("x", "v", "rho", "e", "p"):
-        scale = np.abs(ser[k]).max()
-        np.testing.assert_allclose(par[k], ser[k], rtol=0, atol=1e-12 * scale, err_msg=k)
+    assert_same_particles(comm, par, ser)
     assert summary["steps"] >= 3 and any(b["rebalanced"] for b in summary["balance_log"])
 
 

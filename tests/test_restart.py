@@ -1,7 +1,6 @@
 """Restart: a run of N steps and a run stopped at N/2 and restarted give bit-identical
 particles; SIGTERM writes a restart snapshot and exits 0; bad restart files are refused."""
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -46,6 +46,7 @@ from ..diagnostics_radial import bin_index, binned_terms, finish_binned
 from ..exact.riemann import riemann_exact, wave_positions
 from ..particles import FLUID, FROZEN, ParticleSet
 from .base import Scene, finish_l1, l1_terms, register
+from .sod import tube_particles
 
 FIELDS = ("rho", "v", "p", "e")
 
@@ -98,21 +99,7 @@ class RiemannTube(Scene):
         return (self.cfg.rho_r, self.cfg.u_r, self.cfg.p_r)
 
     def initial_particles(self):
-        cfg = self.cfg
-        m = 1.0 / cfg.n_sph
-        lo, hi = -cfg.buffer * cfg.H, 1.0 + cfg.buffer * cfg.H
-        dxl, dxr = m / cfg.rho_l, m / cfg.rho_r
-        xl = cfg.x0 - dxl * (np.arange(int(np.ceil((cfg.x0 - lo) / dxl))) + 0.5)
-        xr = cfg.x0 + dxr * (np.arange(int(np.ceil((hi - cfg.x0) / dxr))) + 0.5)
-        x = np.concatenate([xl[::-1], xr])
-        left = x < cfg.x0
-        rho = np.where(left, cfg.rho_l, cfg.rho_r)
-        v = np.where(left, cfg.u_l, cfg.u_r)
-        p = np.where(left, cfg.p_l, cfg.p_r)
-        e = p / ((cfg.gamma - 1.0) * rho)
-        kind = np.where((x < 0.0) | (x > 1.0), FROZEN, FLUID).astype(np.uint8)
-        c = np.sqrt(cfg.gamma * p / rho)
-        return ParticleSet(1, x=x, v=v, m=np.full(len(x), m), e=e, rho=rho, p=p, c=c, kind=kind)
+        return tube_particles(self.cfg, self.cfg.u_l, self.cfg.u_r)
 
     def reference(self, x, t):
         return riemann_exact(np.asarray(x), t, self.left, self.right, self.cfg.gamma,

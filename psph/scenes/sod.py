@@ -23,6 +23,27 @@ from ..particles import FLUID, FROZEN, ParticleSet
 from .base import Scene, finish_l1, l1_terms, register
 
 
+def tube_particles(cfg, u_l=0.0, u_r=0.0):
+    """Equal-mass particles of a shock tube on [0, 1] with the jump at cfg.x0 (spacing
+    m / rho on each side), extended by cfg.buffer H beyond both ends as frozen
+    particles; rho, p, e, v of the table (rho of fluid particles is recomputed by the
+    density summation)."""
+    m = 1.0 / cfg.n_sph
+    lo, hi = -cfg.buffer * cfg.H, 1.0 + cfg.buffer * cfg.H
+    dxl, dxr = m / cfg.rho_l, m / cfg.rho_r
+    xl = cfg.x0 - dxl * (np.arange(int(np.ceil((cfg.x0 - lo) / dxl))) + 0.5)
+    xr = cfg.x0 + dxr * (np.arange(int(np.ceil((hi - cfg.x0) / dxr))) + 0.5)
+    x = np.concatenate([xl[::-1], xr])
+    left = x < cfg.x0
+    rho = np.where(left, cfg.rho_l, cfg.rho_r)
+    v = np.where(left, u_l, u_r)
+    p = np.where(left, cfg.p_l, cfg.p_r)
+    e = p / ((cfg.gamma - 1.0) * rho)
+    kind = np.where((x < 0.0) | (x > 1.0), FROZEN, FLUID).astype(np.uint8)
+    c = np.sqrt(cfg.gamma * p / rho)
+    return ParticleSet(1, x=x, v=v, m=np.full(len(x), m), e=e, rho=rho, p=p, c=c, kind=kind)
+
+
 @register
 class Sod(Scene):
     name = "sod"
@@ -59,20 +80,7 @@ class Sod(Scene):
         return (self.cfg.rho_r, 0.0, self.cfg.p_r)
 
     def initial_particles(self):
-        cfg = self.cfg
-        m = 1.0 / cfg.n_sph
-        lo, hi = -cfg.buffer * cfg.H, 1.0 + cfg.buffer * cfg.H
-        dxl, dxr = m / cfg.rho_l, m / cfg.rho_r
-        xl = cfg.x0 - dxl * (np.arange(int(np.ceil((cfg.x0 - lo) / dxl))) + 0.5)
-        xr = cfg.x0 + dxr * (np.arange(int(np.ceil((hi - cfg.x0) / dxr))) + 0.5)
-        x = np.concatenate([xl[::-1], xr])
-        left = x < cfg.x0
-        rho = np.where(left, cfg.rho_l, cfg.rho_r)
-        p = np.where(left, cfg.p_l, cfg.p_r)
-        e = p / ((cfg.gamma - 1.0) * rho)
-        kind = np.where((x < 0.0) | (x > 1.0), FROZEN, FLUID).astype(np.uint8)
-        c = np.sqrt(cfg.gamma * p / rho)
-        return ParticleSet(1, x=x, m=np.full(len(x), m), e=e, rho=rho, p=p, c=c, kind=kind)
+        return tube_particles(self.cfg)
 
     def reference(self, x, t):
         return riemann_exact(np.asarray(x), t, self.left, self.right, self.cfg.gamma, x0=self.cfg.x0)
