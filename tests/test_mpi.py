@@ -180,3 +180,34 @@ def test_ranks_equal_restart_bit_identical(comm, tmp_path_factory):
         scale = np.abs(s[k]).max()
         np.testing.assert_allclose(a[k][oa], s[k][os_], rtol=0, atol=1e-12 * max(scale, 1e-300),
                                    err_msg=k)
+
+
+def test_signal_on_one_rank_checkpoints_all(comm, tmp_path_factory):
+    """SIGUSR1 reaching only one rank (as a signal may) still stops every rank at the
+    end of the same step with one collective restart snapshot."""
+    import os
+    import signal
+    from pathlib import Path
+    from psph.config import resolve
+    from psph.driver import Simulation, install_stop_signals
+    from psph.io.snapshot import read_snapshot
+    from psph.scenes import get_scene
+    base = Path(comm.bcast(str(tmp_path_factory.mktemp("sig")) if comm.rank == 0 else None))
+    cls = get_scene("sod")
+    cfg = resolve(cls, {}, {"progress": "false", "scheme": "KD", "n_sph": "500", "H": "0.06",
+                            "dt": "4e-4", "t_end": "1.0"})
+    sim = Simulation(cls(cfg), cfg, comm=comm)
+    sim.outdir = base
+    install_stop_signals(sim)
+
+    def progress(t, step):
+        if step == 3 and comm.rank == comm.size - 1:
+            os.kill(os.getpid(), signal.SIGUSR1)
+
+    summary = sim.run(progress=progress)
+    signal.signal(signal.SIGUSR1, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    assert summary["interrupted"] and sim.step_no == 3
+    snap = read_snapshot(base / "snap_restart.h5")
+    assert snap["attrs"]["reason"] == "signal" and snap["attrs"]["step"] == 3
+    assert len(snap["id"]) == sim.n_total
