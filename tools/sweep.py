@@ -85,9 +85,11 @@ def run_one(scene, kernel, scheme, level, h_mode, backend, extra):
         row.update(status="failed: " + str(exc)[:200], wall_s=time.perf_counter() - t0)
         return row
     m = s["metrics"] or {}
+    # the gas sphere reports relative errors of the homologous solution instead
+    alias = {"L1_rho": "L1_rho_rel_xi08", "L1_v": "L1_vr_rel", "L1_p": "L1_p_rel_xi08"}
     row.update(n_fluid=s["n_fluid"], steps=s["steps"], wall_s=s["wall_s"] + s["setup_s"],
                updates_per_s=s["particle_updates_per_s"], status="ok",
-               **{k: m.get(k) for k in ("L1_rho", "L1_v", "L1_p", "L1_e")})
+               **{k: m.get(k, m.get(alias.get(k, ""), None)) for k in ("L1_rho", "L1_v", "L1_p", "L1_e")})
     return row
 
 
