@@ -211,8 +211,8 @@ class Simulation:
         fluid = ps.kind[:n] == FLUID
         ok = xp.isfinite(ps.dv[:n]).all(axis=1) & xp.isfinite(ps.de[:n])
         S = diag.get("S")
-        if S is not None:
-            ok &= ~fluid | (S > 0)
+        if S is not None:  # S_a = 0 exactly: a DF particle without neighbours (no force)
+            ok &= ~fluid | (S >= 0)
         bad = xp.flatnonzero(~ok)
 
         def what(i):

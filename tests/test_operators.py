@@ -193,3 +193,13 @@ def test_base_kernel_viscosity_heats_where_the_kernel_gradient_flips(scheme):
         evaluate(ps_off, make_cfg(scheme=scheme, kernel="C4O4", H=H, ac=False, av=False))
         heat[av_kernel] = ps_on.de - ps_off.de
     assert (heat["same"] < 0).all() and (heat["base"] > 0).all()
+
+
+def test_df_particle_without_neighbours_feels_no_force():
+    """A DF particle alone in vacuum (S_a = 0 exactly) gets dv = 0, de = 0, not NaN."""
+    x = np.array([[0.0], [0.05], [5.0]])
+    ps = ParticleSet(1, x=x, m=np.ones(3), e=np.array([1.0, 2.0, 1.0]))
+    diag, _ = evaluate(ps, make_cfg(scheme="DF", kernel="C4O4", H=0.3))
+    assert diag["S"][2] == 0.0
+    assert ps.dv[2, 0] == 0.0 and ps.de[2] == 0.0
+    assert np.isfinite(ps.dv[:2]).all() and ps.dv[0, 0] != 0.0

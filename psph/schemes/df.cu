@@ -107,8 +107,11 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
 #endif
     if (s_floor > R(0.0) && Sa < s_floor * ta.x)
         Sa = s_floor * ta.x;
+    // |S_a| at rounding level: no neighbour within H (alone in vacuum): no DF force
+    if (fabs((double)Sa) <= 1e-12 * (double)ta.x)
+        Sa = R(0.0);
     S[i] = (double)Sa;
-    const real fac = R(DIM) / Sa;
+    const real fac = (Sa != R(0.0)) ? R(DIM) / Sa : R(0.0);
     dv[i * DIM] = (double)(-fac * g0 + a0);
     if (DIM > 1)
         dv[i * DIM + (DIM > 1 ? 1 : 0)] = (double)(-fac * g1 + a1);

@@ -21,7 +21,9 @@ linear fields (the normalisation no longer matches the softened weights);
     M_a = rho_a sum_{b!=a} (m_b / rho_b) W_ab r^2 / (r^2 + eps_df H^2)
 
 (which equals S_a on a uniform lattice when eps_df = 0). A pair at exactly the same
-position has r_ab = 0 and contributes nothing.
+position has r_ab = 0 and contributes nothing; a particle with no neighbour within H
+(|S_a| <= 1e-12 rho_a: S_a is set to 0) feels no DF force, while S_a < 0 (an order-6 kernel with too few
+neighbours) stops the run.
 """
 import numpy as np
 from numba import njit, prange
@@ -112,8 +114,11 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
             Sa = rho[i] * msum
         if s_floor > 0.0 and Sa < s_floor * rho[i]:
             Sa = s_floor * rho[i]
+        # |S_a| at rounding level: no neighbour within H (alone in vacuum): no DF force
+        if abs(Sa) <= 1e-12 * rho[i]:
+            Sa = 0.0
         S[i] = Sa
-        fac = dim / Sa
+        fac = dim / Sa if Sa != 0.0 else 0.0
         dv[i, 0] = -fac * g0 + a0
         if dim > 1:
             dv[i, 1] = -fac * g1 + a1
