@@ -45,7 +45,7 @@ def resolution(scene, level, h_mode):
             H, dt = H / f, dt / f
         return {"n_sph": int(n), "H": H, "dt": dt}
     if scene == "shu_osher":
-        n, H, dt = 250 * f, 0.04, 2e-4
+        n, H, dt = 125 * f, 0.08, 4e-4
         if h_mode == "ratio":
             H, dt = H / f, dt / f
         return {"n_sph": int(n), "H": H, "dt": dt}
@@ -123,7 +123,8 @@ def plots(rows, outdir: Path):
     outdir.mkdir(parents=True, exist_ok=True)
     summary = []
     for scene in sorted({r["scene"] for r in rows}):
-        ok = [r for r in rows if r["scene"] == scene and r["status"] == "ok" and r["L1_rho"]]
+        ok = [r for r in rows if r["scene"] == scene and r["status"] == "ok"
+              and r["L1_rho"] not in ("", "None", None)]
         if not ok:
             continue
         fig, ax = plt.subplots(1, 2, figsize=(13, 5.5))
