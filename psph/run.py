@@ -49,10 +49,9 @@ def list_everything(scene_name=None) -> str:
     lines.append("schemes: KD (kernel derivative), DF (derivative free)")
     scenes = [get_scene(scene_name)] if scene_name else [SCENES[k] for k in sorted(SCENES)]
     run_keys = {p.name for p in RUN_PARAMS}
-    lines.append("run keys (default shown for the first scene listed; scenes override some):")
-    params = declared(scenes[0])
-    for name in [p.name for p in RUN_PARAMS]:
-        lines.append(_describe(params[name]))
+    lines.append("run keys (general defaults; the scenes' own defaults are listed under each):")
+    for prm in RUN_PARAMS:
+        lines.append(_describe(prm))
     for cls in scenes:
         lines.append(f"keys of scene {cls.name}:")
         params = declared(cls)
