@@ -24,8 +24,6 @@ set -euo pipefail
 PY=${1:?usage: bash scripts/install_parallel_h5py.sh PATH_TO_PYTHON}
 PY=$(command -v "$PY") || { echo "install_parallel_h5py: no python at $1" >&2; exit 2; }
 NICE=${NICE:-nice -n 10}
-SUDO=""
-[ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null && SUDO=sudo
 log() { echo "install_parallel_h5py: $*"; }
 
 has_mpi_h5py() {
@@ -36,14 +34,8 @@ if has_mpi_h5py; then
     exit 0
 fi
 
-apt_install() {  # apt_install PKG... : install Debian packages that are missing
-    local missing=()
-    for p in "$@"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
-    [ ${#missing[@]} -eq 0 ] && return 0
-    log "installing Debian packages: ${missing[*]}"
-    $SUDO apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
-}
+APT_TAG=install_parallel_h5py
+. "$(dirname "${BASH_SOURCE[0]}")/apt.sh"
 apt_install openmpi-bin libopenmpi-dev libhdf5-openmpi-dev
 
 HDF5_DIR=/usr/lib/x86_64-linux-gnu/hdf5/openmpi

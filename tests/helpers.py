@@ -1,5 +1,7 @@
 """Shared helpers for the tests: configs and one right-hand-side evaluation on a
 hand-built particle set."""
+import os
+
 import numpy as np
 
 from psph.backends.cpu import CPUBackend
@@ -44,3 +46,16 @@ def evaluate(ps, cfg, box=None, periodic=None, density=True):
         ps.c[:n] = np.sqrt(cfg.gamma * ps.p[:n] / ps.rho[:n])
     dom.update_halos(ps, ("rho", "p", "c"))
     return backend.rhs(ps), backend
+
+
+def crash_on_rename(monkeypatch, final_name):
+    """os.replace raises where the target is ``final_name``: the process 'dies' after
+    writing the temporary file and before it takes the final name."""
+    real = os.replace
+
+    def replace(src, dst):
+        if os.path.basename(dst) == final_name:
+            raise OSError("killed")
+        real(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)

@@ -15,6 +15,8 @@ from psph.io.snapshot import FORMAT, SnapshotError, read_snapshot, write_snapsho
 from psph.parallel.comm import SerialComm
 from psph.particles import FROZEN, SNAPSHOT_FIELDS, ParticleSet
 
+from helpers import crash_on_rename
+
 ATTRS = {"time": 0.125, "step": 7, "scene": "sod", "kernel": "C4O4", "scheme": "KD",
          "config": {"kernel": "C4O4", "H": 0.02, "t_end": 0.2}}
 
@@ -225,20 +227,7 @@ def test_virtual_snapshot_with_a_lost_or_foreign_part_is_rejected(tmp_path):
     assert "\n" not in str(err.value)
 
 
-# -- a crash between writing and renaming ------------------------------------------------
-def crash_on_rename(monkeypatch, final_name):
-    """os.replace raises where the target is ``final_name``: the process 'dies' after
-    writing the temporary file and before it takes the final name."""
-    real = os.replace
-
-    def replace(src, dst):
-        if os.path.basename(dst) == final_name:
-            raise OSError("killed")
-        real(src, dst)
-
-    monkeypatch.setattr(os, "replace", replace)
-
-
+# -- a crash between writing and renaming (tests/helpers.py: crash_on_rename) -----------
 @pytest.mark.parametrize("mode", ["serial", "virtual"])
 def test_kill_before_rename_leaves_earlier_snapshots_intact(tmp_path, monkeypatch, mode):
     ps0, ps1 = particles(3, 10, seed=0), particles(3, 12, seed=1)

@@ -14,6 +14,8 @@ import pytest
 
 from psph.particles import SNAPSHOT_FIELDS, ParticleSet
 
+from helpers import crash_on_rename
+
 pytestmark = pytest.mark.mpi(min_size=2)
 
 ATTRS = {"time": 0.5, "step": 40, "scene": "sod", "kernel": "C4O4", "scheme": "DF",
@@ -115,17 +117,6 @@ def test_restart_by_slab_and_by_share(comm, shared, mode):
     np.testing.assert_array_equal(got.id, allp["id"][mine])
     np.testing.assert_array_equal(got.e, allp["e"][mine])
     assert got.n_owned == got.n == int(mine.sum())
-
-
-def crash_on_rename(monkeypatch, final_name):
-    real = os.replace
-
-    def replace(src, dst):
-        if os.path.basename(dst) == final_name:
-            raise OSError("killed")
-        real(src, dst)
-
-    monkeypatch.setattr(os, "replace", replace)
 
 
 @pytest.mark.parametrize("mode", MODES)

@@ -92,6 +92,14 @@ def l1_terms(prefix, vol, mask, values: dict, ref: dict) -> dict:
     return out
 
 
+def l1_terms_1d(ps, window, ref) -> dict:
+    """``l1_terms`` of rho, v (its x component), p, e of a 1D scene's owned particles
+    selected by ``window``, against ``ref``."""
+    n = ps.n_owned
+    vals = {"rho": ps.rho[:n], "v": ps.v[:n, 0], "p": ps.p[:n], "e": ps.e[:n]}
+    return l1_terms("", ps.m[:n] / ps.rho[:n], window, vals, ref)
+
+
 def finish_l1(prefix, terms, names) -> dict:
     """L1 norms: the volume-weighted sums as they are (the grid-code convention: the
     window's length/volume is part of the norm), and the particle mean."""

@@ -45,7 +45,7 @@ from ..config import ConfigError, Param, positive
 from ..diagnostics_radial import bin_index, binned_terms, finish_binned
 from ..exact.riemann import riemann_exact, wave_positions
 from ..particles import FLUID, FROZEN, ParticleSet
-from .base import Scene, finish_l1, l1_terms, register
+from .base import Scene, finish_l1, l1_terms_1d, register
 from .sod import tube_particles
 
 FIELDS = ("rho", "v", "p", "e")
@@ -114,8 +114,7 @@ class RiemannTube(Scene):
         x = ps.x[:n, 0]
         window = (ps.kind[:n] == FLUID) & (x > 0.0) & (x < 1.0)
         ref = self.reference(x, t)
-        vals = {"rho": ps.rho[:n], "v": ps.v[:n, 0], "p": ps.p[:n], "e": ps.e[:n]}
-        terms = l1_terms("", ps.m[:n] / ps.rho[:n], window, vals, ref)
+        terms = l1_terms_1d(ps, window, ref)
         terms.update(self.extra_terms(ps, t, window, ref))
         return terms
 
@@ -284,8 +283,7 @@ class Noh(Scene):
         x = ps.x[:n, 0]
         window = (ps.kind[:n] == FLUID) & (x > 0.0) & (x < 1.0)
         ref = self.reference(x, t)
-        vals = {"rho": ps.rho[:n], "v": ps.v[:n, 0], "p": ps.p[:n], "e": ps.e[:n]}
-        terms = l1_terms("", ps.m[:n] / ps.rho[:n], window, vals, ref)
+        terms = l1_terms_1d(ps, window, ref)
         centre = window & (np.abs(x - self.x0) < c.H)
         rho_post = c.rho0 * (c.gamma + 1.0) / (c.gamma - 1.0)
         dense = window & (ps.rho[:n] > 0.5 * (c.rho0 + rho_post))

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..config import Param, positive
 from ..particles import FLUID, FROZEN, ParticleSet
-from .base import Scene, finish_l1, l1_terms, register
+from .base import Scene, finish_l1, l1_terms_1d, register
 
 RHO_L, U_L, P_L = 27.0 / 7.0, 4.0 * np.sqrt(35.0) / 9.0, 31.0 / 3.0
 X_SHOCK, X_LEFT, X_RIGHT = -4.0, -10.2, 5.0
@@ -123,8 +123,7 @@ class ShuOsher(Scene):
         if ref is None:
             return {}
         window = (ps.kind[:n] == FLUID) & (x >= -5.0) & (x <= 5.0)
-        vals = {"rho": ps.rho[:n], "v": ps.v[:n, 0], "p": ps.p[:n], "e": ps.e[:n]}
-        return l1_terms("", ps.m[:n] / ps.rho[:n], window, vals, ref)
+        return l1_terms_1d(ps, window, ref)
 
     def finish_metrics(self, terms, t):
         if not terms:

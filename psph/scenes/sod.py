@@ -20,7 +20,7 @@ import numpy as np
 from ..config import Param, positive
 from ..exact.riemann import riemann_exact, wave_positions
 from ..particles import FLUID, FROZEN, ParticleSet
-from .base import Scene, finish_l1, l1_terms, register
+from .base import Scene, finish_l1, l1_terms_1d, register
 
 
 def tube_particles(cfg, u_l=0.0, u_r=0.0):
@@ -95,9 +95,7 @@ class Sod(Scene):
         x = ps.x[:n, 0]
         fluid = (ps.kind[:n] == FLUID) & (x > 0.0) & (x < 1.0)
         ref = self.reference(x, t)
-        vals = {"rho": ps.rho[:n], "v": ps.v[:n, 0], "p": ps.p[:n], "e": ps.e[:n]}
-        vol = ps.m[:n] / ps.rho[:n]
-        terms = l1_terms("", vol, fluid, vals, ref)
+        terms = l1_terms_1d(ps, fluid, ref)
         if t > 0:
             w = wave_positions(self.left, self.right, self.cfg.gamma, t, x0=self.cfg.x0)
             H = self.cfg.H
