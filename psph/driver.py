@@ -73,7 +73,7 @@ class Simulation:
         self.kernel = get_kernel(cfg.kernel, scene.dim)
         self.scheme = SCHEMES[cfg.scheme]
         if backend in ("gpu", "auto"):
-            self._pick_device(backend)
+            self._pick_device()
         self.backend = make_backend(backend, self.kernel, cfg)
         lo, hi, periodic = scene.box()
         self.domain = Domain(self.comm, scene.dim, lo, hi, periodic, cfg.H)
@@ -104,9 +104,10 @@ class Simulation:
                 self.evaluate(migrate=True)
             self.totals0 = self.totals()
 
-    def _pick_device(self, backend):
-        """GPU ranks use device (node-local rank mod device count); halo buffers go
-        through host memory unless the MPI library is CUDA-aware (logged)."""
+    def _pick_device(self):
+        """GPU ranks use device (node-local rank mod device count). Halo buffers go
+        through host memory (psph.parallel.domain); whether the MPI library could take
+        device buffers is logged."""
         from .backends import gpu_available
         if not gpu_available():
             return
@@ -115,9 +116,9 @@ class Simulation:
         dev = node_local_rank() % cupy.cuda.runtime.getDeviceCount()
         cupy.cuda.Device(dev).use()
         if self.comm.rank == 0:
-            staging = "CUDA-aware MPI" if cuda_aware_mpi() else "host staging"
+            aware = "is" if cuda_aware_mpi() else "is not"
             self.log(f"GPU: rank 0 on device {dev} of {cupy.cuda.runtime.getDeviceCount()}; "
-                     f"halo exchange by {staging}")
+                     f"halos staged through host memory (the MPI library {aware} CUDA-aware)")
 
     def _set_cuts(self, cuts):
         if self.domain.periodic[0]:
@@ -250,14 +251,14 @@ class Simulation:
             with self.timers("balance"):
                 self.rebalance()
 
-    def rebalance(self, force=False) -> None:
+    def rebalance(self) -> None:
         """New slab cuts from the weighted quantiles of x over all ranks (weight: the
         particle's neighbour-range work is not yet measured, so 1 per particle) when the
         particle-count imbalance max/mean exceeds rebalance_threshold. The particles move
         at the next migration. Logged in ``self.balance_log``."""
         ps = self.ps
         before = imbalance(self.comm, ps.n_owned)
-        moved = force or before >= self.cfg.rebalance_threshold
+        moved = before >= self.cfg.rebalance_threshold
         if moved:
             n = ps.n_owned
             self._set_cuts(global_cuts(self.comm, to_host(ps.x[:n, 0]), np.ones(n), self.comm.size))
