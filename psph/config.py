@@ -89,7 +89,19 @@ RUN_PARAMS = (
     Param("kernel", "C4O4", "Wendland kernel CkOp", str, choices=KERNELS),
     Param("scheme", "DF", "Euler discretisation: KD (kernel derivative) or DF (derivative free)",
           str, choices=("KD", "DF")),
-    positive("H", 0.02, "kernel support radius (W = 0 beyond H)"),
+    positive("H", 0.02, "kernel support radius (W = 0 beyond H); h_mode = fixed"),
+    Param("h_mode", "fixed", "support radius: fixed (one H for all, the method's) or adaptive "
+          "(H_a = eta (m_a/rho_a)^(1/d) per particle, n_ngb = c_d eta^d neighbours, c_d = 2, "
+          "pi, 4 pi/3; closure with the base kernel CkO2, grad-h terms in KD)",
+          str, choices=("fixed", "adaptive")),
+    nonneg("n_ngb", 0.0, "h_mode = adaptive: target number of particles within H_a, self "
+           "included (0: the dimension's default, 1D 10, 2D 40, 3D 100)"),
+    positive("h_tol", 1e-5, "h_mode = adaptive: relative tolerance of the H_a iteration"),
+    Param("h_iter_max", 30, "h_mode = adaptive: iteration cap of the H_a closure "
+          "(Newton with bisection)", int, minimum=1),
+    Param("h_grow", 1.25, "h_mode = adaptive: search radius (grid cells, halo width) = h_grow "
+          "x the largest H_a of the last step, widened when a closure needs more",
+          float, minimum=1.0, strict_min=True),
     nonneg("t_end", 0.2, "end time"),
     positive("dt", 1e-4, "time step (dt_mode = fixed) or its upper bound (courant)"),
     Param("dt_mode", "fixed", "fixed dt, or Courant-limited dt = cfl (H/2) / max vsig",
@@ -124,6 +136,22 @@ RUN_PARAMS = (
           int, choices=(1, 2)),
     Param("progress", True, "show a progress bar on a terminal", bool),
 )
+
+
+#: n_ngb = 0 means these (particles within H_a, self included)
+DEFAULT_NGB = {1: 10.0, 2: 40.0, 3: 100.0}
+#: c_d of n_ngb = c_d eta^d (psph.backends.cpu.NGB_VOLUME)
+_NGB_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
+
+
+def check_n_ngb(n_ngb, kernel, dim) -> None:
+    """The closure rho~(H) H^d = m eta^d has a root only if eta^d exceeds the self term
+    sigma w(0) of the base kernel: n_ngb > c_d sigma w(0)."""
+    from .kernels import get_kernel
+    least = _NGB_VOLUME[dim] * get_kernel(kernel[:3] + "2", dim).w0(1.0)
+    if not n_ngb > least:
+        raise ConfigError(f"n_ngb={n_ngb!r} is too small for {kernel} in {dim}D; allowed: "
+                          f"n_ngb > {least:.3g} (the self term alone; use 2-3x that or more)")
 
 
 class Config(Mapping):
@@ -211,8 +239,12 @@ def resolve(scene_cls, toml_values=None, set_values=None) -> Config:
     # derived defaults (e.g. H from the particle spacing when the scene's H default is
     # 0 and no layer set it)
     values = scene_cls.derive(values)
+    if values.get("n_ngb", 1) == 0:
+        values["n_ngb"] = DEFAULT_NGB[scene_cls.dim]
     cfg = Config(values)
     if not cfg.H > 0:
         raise ConfigError(f"H={cfg.H!r} is out of range; allowed: H > 0")
+    if cfg.h_mode == "adaptive":
+        check_n_ngb(cfg.n_ngb, cfg.kernel, scene_cls.dim)
     scene_cls.validate(cfg)
     return cfg

@@ -3,11 +3,16 @@
 One evaluation of the right-hand side (the stage names are the timer names):
 
     migrate     owned particles that left their slab go to their new rank
-    halos       halo copies of x, v, e, m, id, kind (other ranks, periodic images)
-    neighbours  cell grid sorted by key, neighbour ranges of each owned particle
-    density     rho = sum_b m_b W_ab (owned fluid particles)
+    halos       halo copies of all fields (other ranks, periodic images) within the
+                search radius: H (h_mode = fixed), or h_grow x the largest H_a of the
+                last step (adaptive)
+    neighbours  cell grid (cells of the search radius) sorted by key, neighbour
+                ranges of each owned particle
+    density     rho = sum_b m_b W_ab (owned fluid particles); adaptive: H_a from the
+                closure, iterated per particle (a root beyond the search radius
+                widens it and repeats halos, neighbours, density)
     eos         p, c from rho, e
-    halos_rho   halo copies of the scheme's HALO_FIELDS (rho, p, c)
+    halos_rho   halo copies of the scheme's HALO_FIELDS (rho, p, c; adaptive: + H, zeta)
     rhs         dv/dt, de/dt of the scheme (KD or DF) with AV and AC
     dt          global minimum of the Courant and force limits (dt_mode = courant)
 
@@ -16,8 +21,9 @@ Leapfrog step (kick-drift-kick, one evaluation, velocities predicted for the AV)
     evaluate at (x, v_pred, e_pred) -> a', de'
     v = v_pred + dt/2 (a' - a);  e = e_pred + dt/2 (de' - de)
 which is v + dt/2 (a + a'), the KDK update. RK2 (Heun): predictor y1 = y0 + dt f(y0),
-evaluate f(y1) without migration, y = y0 + dt/2 (f(y0) + f(y1)), evaluate f(y) for the
-next step.
+evaluate f(y1) (with migration), y = y0 + dt/2 (f(y0) + f(y1)) written as
+y1 + dt/2 (f(y1) - f(y0)) so that only f(y0) (ps.dv, ps.de, which migrate) is needed,
+evaluate f(y) for the next step.
 """
 from __future__ import annotations
 
@@ -37,6 +43,15 @@ from .parallel.balance import global_cuts, imbalance, weighted_cuts
 from .parallel.domain import Domain
 from .particles import FLUID, to_host
 from .schemes import SCHEMES
+from .schemes.common import H_NEEDS_WIDER, H_NO_CONVERGENCE
+
+#: how often one evaluation may double its search radius for the H_a closure
+MAX_WIDEN = 5
+
+
+#: DF: a fluid particle with neighbours needs S_a > S_MIN_REL rho_a (float32 rounding
+#: of rho - m W(0) is about 1e-7 rho, float64 1e-16)
+S_MIN_REL = 1e-6
 
 
 class SimulationFailure(RuntimeError):
@@ -72,6 +87,10 @@ class Simulation:
         self.timers = Timers()
         self.kernel = get_kernel(cfg.kernel, scene.dim)
         self.scheme = SCHEMES[cfg.scheme]
+        self.adaptive = cfg.get("h_mode", "fixed") == "adaptive"
+        self.halo_fields = (self.scheme.HALO_FIELDS_ADAPTIVE if self.adaptive
+                            else self.scheme.HALO_FIELDS)
+        self.h_log = []
         if backend in ("gpu", "auto"):
             self._pick_device()
         self.backend = make_backend(backend, self.kernel, cfg)
@@ -87,6 +106,7 @@ class Simulation:
         self.stop_signal = None
         if restart is None:
             ps = scene.initial_particles()
+            self._initial_H(ps)
             self.domain.wrap(ps)
             if self.comm.size > 1:  # every rank holds the same initial set: same cuts
                 self._set_cuts(weighted_cuts(ps.x[:, 0], np.ones(ps.n), self.comm.size))
@@ -119,6 +139,26 @@ class Simulation:
             aware = "is" if cuda_aware_mpi() else "is not"
             self.log(f"GPU: rank 0 on device {dev} of {cupy.cuda.runtime.getDeviceCount()}; "
                      f"halos staged through host memory (the MPI library {aware} CUDA-aware)")
+
+    def _initial_H(self, ps) -> None:
+        """Support radii of the initial particles: cfg.H (fixed), or the closure's value
+        H_a = eta (m_a / rho_a)^(1/d) for the scene's table density (adaptive; the
+        starting guess of the first iteration, and final for FROZEN particles);
+        cfg.H where a scene gives no density."""
+        ps.H[:] = self.cfg.H
+        if self.adaptive:
+            from .backends.cpu import eta_d
+            ok = ps.rho > 0
+            ps.H[ok] = (eta_d(self.cfg, ps.dim) * ps.m[ok] / ps.rho[ok]) ** (1.0 / ps.dim)
+
+    def _search_radius(self) -> float:
+        """Halo width and grid cell size: cfg.H, or h_grow x the largest H_a (global)."""
+        if not self.adaptive:
+            return self.cfg.H
+        n = self.ps.n_owned
+        hmax = float(self.ps.H[:n].max()) if n else 0.0
+        hmax = self.comm.allreduce(hmax, "max")
+        return self.cfg.h_grow * (hmax if hmax > 0 else self.cfg.H)
 
     def _set_cuts(self, cuts):
         if self.domain.periodic[0]:
@@ -162,17 +202,26 @@ class Simulation:
                 self.balance_log[-1]["after"] = imbalance(self.comm, ps.n_owned)
         else:
             ps.drop_halos()
-        with T("halos"):
-            d.exchange_halos(ps)
-        with T("neighbours"):
-            b.neighbours(ps)
-        with T("density"):
-            b.density(ps)
+        width = self._search_radius()
+        for widen in range(MAX_WIDEN + 1):
+            with T("halos"):
+                try:
+                    d.exchange_halos(ps, width)
+                except ValueError as exc:  # a periodic box shorter than two halo widths
+                    raise SimulationFailure(f"step {self.step_no} (t = {self.t:.6g}): {exc}") from None
+            with T("neighbours"):
+                b.neighbours(ps, width if self.adaptive else None)
+            with T("density"):
+                st = b.density(ps)
+            if st is None or not self._closure_wider(st, width, last=widen == MAX_WIDEN):
+                break
+            width *= 2.0
+            ps.drop_halos()
         with T("eos"):
             b.eos(ps)
         self._check_state()
         with T("halos_rho"):
-            d.update_halos(ps, self.scheme.HALO_FIELDS)
+            d.update_halos(ps, self.halo_fields)
         n = ps.n_owned
         old = (ps.dv[:n].copy(), ps.de[:n].copy())
         with T("rhs"):
@@ -199,6 +248,26 @@ class Simulation:
         msgs = [m for m in self.comm.allgather(msg) if m]
         raise SimulationFailure(msgs[0])
 
+    def _closure_wider(self, st, width, last) -> bool:
+        """Collective: True if some particle's H_a closure has its root beyond the
+        search radius ``width`` (the caller doubles it and repeats); raises for a
+        closure that did not converge, or still needs more at the last widening."""
+        xp = self.ps.xp
+        status = st["status"]
+        wider = xp.flatnonzero(status == H_NEEDS_WIDER)
+        stuck = xp.flatnonzero(status == H_NO_CONVERGENCE)
+        self.h_iters = (int(st["iters"].sum()), self.ps.n_owned)
+        ps = self.ps
+        self._fail(stuck, lambda i: f"no converged support radius after h_iter_max = "
+                                    f"{self.cfg.h_iter_max} iterations (H = {float(ps.H[i]):.6g}); "
+                                    "raise h_iter_max or h_tol")
+        n_wider = self.comm.allreduce(int(len(wider)))
+        if n_wider and last:
+            self._fail(wider, lambda i: f"fewer than n_ngb = {self.cfg.n_ngb:g} neighbours "
+                                        f"within H = {width:.6g} ({2 ** MAX_WIDEN}x the "
+                                        f"search radius; a particle astray in vacuum?)")
+        return n_wider > 0
+
     def _check_state(self):
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         rho, p = ps.rho[:n], ps.p[:n]
@@ -207,20 +276,32 @@ class Simulation:
         self._fail(bad, lambda i: f"rho = {float(rho[i]):.6g}, p = {float(p[i]):.6g}, "
                                   f"e = {float(ps.e[i]):.6g}")
 
+    def _check_kept(self):
+        """The state kept after the corrector (the evaluation checked the predicted
+        one): e of owned fluid particles finite and positive."""
+        ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
+        e = ps.e[:n]
+        bad = xp.flatnonzero((ps.kind[:n] == FLUID) & ~(e > 0))
+        self._fail(bad, lambda i: f"e = {float(e[i]):.6g} after the step's corrector "
+                                  f"(rho = {float(ps.rho[i]):.6g})")
+
     def _check_rhs(self, diag):
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         fluid = ps.kind[:n] == FLUID
         ok = xp.isfinite(ps.dv[:n]).all(axis=1) & xp.isfinite(ps.de[:n])
         S = diag.get("S")
-        if S is not None:  # S_a = 0 exactly: a DF particle without neighbours (no force)
-            ok &= ~fluid | (S >= 0)
+        if S is not None:
+            # S_a = 0 exactly: a DF particle without neighbours (no force); a positive
+            # S_a at rounding level of rho_a would divide the DF sums by noise
+            ok &= ~fluid | (S == 0) | (S > S_MIN_REL * ps.rho[:n])
         bad = xp.flatnonzero(~ok)
 
         def what(i):
             s = ""
             if S is not None:
                 s = (f"S_a = {float(S[i]):.6g} (rho = {float(ps.rho[i]):.6g}, m W(0) = "
-                     f"{float(ps.m[i]) * self.kernel.w0(self.cfg.H):.6g}) ")
+                     f"{float(ps.m[i]) * self.kernel.w0(float(ps.H[i])):.6g}; DF needs "
+                     f"S_a > {S_MIN_REL:g} rho: try s_floor=0.1 or scheme=KD) ")
             return s + f"dv = {to_host(ps.dv[i])}, de = {float(ps.de[i]):.6g}"
         self._fail(bad, what)
 
@@ -229,9 +310,22 @@ class Simulation:
         if cfg.dt_mode == "fixed":
             return cfg.dt
         n = self.ps.n_owned
+        dt = cfg.dt
+        if self.adaptive:  # per particle: cfl (H_a/2) / vsig_a, cfl sqrt((H_a/2) / |a_a|)
+            if n:
+                xp, H = self.ps.xp, self.ps.H[:n]
+                fl = self.ps.kind[:n] == FLUID
+                with np.errstate(divide="ignore"):
+                    vs = diag["vsig"]
+                    t_c = float(xp.where(fl & (vs > 0), 0.5 * H / xp.where(vs > 0, vs, 1.0),
+                                         np.inf).min())
+                    acc = xp.sqrt((self.ps.dv[:n] ** 2).sum(axis=1))
+                    t_f = float(xp.where(fl & (acc > 0), xp.sqrt(0.5 * H / xp.where(acc > 0, acc, 1.0)),
+                                         np.inf).min())
+                dt = min(dt, cfg.cfl * t_c, cfg.cfl * t_f)
+            return self.comm.allreduce(dt, "min")
         vsig = float(diag["vsig"].max()) if n else 0.0
         amax = float(((self.ps.dv[:n] ** 2).sum(axis=1)).max()) ** 0.5 if n else 0.0
-        dt = cfg.dt
         if vsig > 0:
             dt = min(dt, cfg.cfl * 0.5 * cfg.H / vsig)
         if amax > 0:
@@ -246,6 +340,7 @@ class Simulation:
             self._rk2(dt)
         self.t += dt
         self.step_no += 1
+        self._check_kept()
         every = self.cfg.rebalance_every
         if self.comm.size > 1 and every and self.step_no % every == 0:
             with self.timers("balance"):
@@ -286,15 +381,18 @@ class Simulation:
         ps = self.ps
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
-        x0, v0, e0 = ps.x[:n].copy(), ps.v[:n].copy(), ps.e[:n].copy()
-        a0, de0 = ps.dv[:n].copy(), ps.de[:n].copy()
-        ps.x[:n] += dt * v0
-        ps.v[:n][fl] += dt * a0[fl]
-        ps.e[:n][fl] += dt * de0[fl]
-        self.evaluate(migrate=False)  # particles move less than H: no migration needed
-        ps.x[:n] = x0 + 0.5 * dt * (v0 + ps.v[:n])
-        ps.v[:n][fl] = v0[fl] + 0.5 * dt * (a0[fl] + ps.dv[:n][fl])
-        ps.e[:n][fl] = e0[fl] + 0.5 * dt * (de0[fl] + ps.de[:n][fl])
+        ps.x[:n] += dt * ps.v[:n]  # y1 = y0 + dt f(y0)
+        ps.v[:n][fl] += dt * ps.dv[:n][fl]
+        ps.e[:n][fl] += dt * ps.de[:n][fl]
+        # f(y1), after migration: a particle that drifted past a cut is evaluated by
+        # its new rank with all its neighbours; f(y0) travels with it in dv, de
+        a0, de0 = self.evaluate(migrate=True)
+        n = ps.n_owned
+        fl = ps.kind[:n] == FLUID
+        # y = y1 + dt/2 (f(y1) - f(y0)); x: v1 - v0 = dt a0
+        ps.x[:n][fl] += 0.5 * dt * dt * a0[fl]
+        ps.v[:n][fl] += 0.5 * dt * (ps.dv[:n][fl] - a0[fl])
+        ps.e[:n][fl] += 0.5 * dt * (ps.de[:n][fl] - de0[fl])
         self.evaluate(migrate=True)
 
     # -- diagnostics ----------------------------------------------------------------

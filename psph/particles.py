@@ -14,6 +14,12 @@ Fields (names as in the equations and in the HDF5 snapshots):
     dv (n, d), de: the right-hand side of the last evaluation (meaningful for owned
          particles; part of the integrator's state, so it migrates and is stored in
          snapshots for bit-identical restarts)
+    H    support radius of the particle: cfg.H everywhere (h_mode = fixed), or its own
+         H_a from the density closure (h_mode = adaptive; the next step's starting guess,
+         so it is stored in snapshots)
+    zeta grad-h factor of the adaptive KD force, grad_a W_ab(H_a) + zeta_a grad_a
+         W~_ab(H_a) (W~ the base kernel; see psph.schemes.common.density_adaptive);
+         0 in fixed mode; recomputed every evaluation, not stored
 
 Arrays are numpy here; a GPU backend holds the same names as device arrays.
 """
@@ -27,10 +33,10 @@ FROZEN = 1
 #: per-particle fields and their dtype; vector fields have shape (n, d)
 FIELDS = {
     "x": "vec", "v": "vec", "m": "f8", "e": "f8", "rho": "f8", "p": "f8", "c": "f8",
-    "id": "i8", "kind": "u1", "dv": "vec", "de": "f8",
+    "id": "i8", "kind": "u1", "dv": "vec", "de": "f8", "H": "f8", "zeta": "f8",
 }
 #: fields written to snapshots, in this order
-SNAPSHOT_FIELDS = ("x", "v", "m", "rho", "e", "p", "id", "kind", "dv", "de")
+SNAPSHOT_FIELDS = ("x", "v", "m", "rho", "e", "p", "id", "kind", "dv", "de", "H")
 
 
 def array_module(a):

@@ -134,6 +134,17 @@ def build_grid(x, n_owned, H) -> Grid:
     return Grid(order, me[:n_owned], lo, hi)
 
 
+#: c_d of n_ngb = c_d eta^d: the number of particles inside a support radius of eta
+#: spacings (m / rho)^(1/d), self included, on a uniform set
+NGB_VOLUME = {1: 2.0, 2: np.pi, 3: 4.0 * np.pi / 3.0}
+
+
+def eta_d(cfg, dim) -> float:
+    """eta^d of the closure H_a = eta (m_a / rho_a)^(1/d), from the target neighbour
+    number: eta^d = n_ngb / c_d."""
+    return cfg.n_ngb / NGB_VOLUME[dim]
+
+
 class CPUBackend:
     """numba backend. Stage methods read and write a ParticleSet in place."""
 
@@ -155,18 +166,39 @@ class CPUBackend:
         self.own_av = cfg.av_kernel == "base" and not kernel.name.endswith("O2")
         self.gc_av = (get_kernel(kernel.name[:3] + "2", kernel.dim).packed()[3]
                       if self.own_av else self.gc)
+        # adaptive support radii: closure with the base kernel CkO2 (DESIGN.md 1b)
+        self.adaptive = getattr(cfg, "h_mode", "fixed") == "adaptive"
+        base = get_kernel(kernel.name[:3] + "2", kernel.dim)
+        self.high_order = not kernel.name.endswith("O2")
+        self.qcb, self.gcb = base.packed()[2:]
+        self.eta_d = eta_d(cfg, kernel.dim) if self.adaptive else 0.0
         self.grid = None
 
-    def neighbours(self, ps) -> None:
-        """Stage 'neighbours': sort all particles by cell and find the key ranges."""
-        self.grid = build_grid(ps.x, ps.n_owned, self.H)
+    def neighbours(self, ps, h_search=None) -> None:
+        """Stage 'neighbours': sort all particles by cell (cells of size H, or of the
+        search radius ``h_search`` >= every H_a in adaptive mode) and find the key
+        ranges."""
+        self.grid = build_grid(ps.x, ps.n_owned, self.H if h_search is None else h_search)
+        self.h_search = h_search
 
-    def density(self, ps) -> None:
-        """Stage 'density': rho of owned fluid particles (frozen ones keep theirs)."""
+    def density(self, ps) -> dict | None:
+        """Stage 'density': rho of owned fluid particles (frozen ones keep theirs); in
+        adaptive mode also H_a (from the closure, starting at ps.H) and zeta_a, with
+        per-particle ``status`` (psph.schemes.common.H_OK, ...) and ``iters``."""
         g = self.grid
-        from ..schemes.common import density
-        density(ps.n_owned, ps.x, ps.kind, g.sorted(ps.x), g.sorted(ps.m), g.lo, g.hi,
-                self.H, self.n, self.qc, self.normw, ps.rho)
+        from ..schemes.common import density, density_adaptive
+        if not self.adaptive:
+            density(ps.n_owned, ps.x, ps.kind, g.sorted(ps.x), g.sorted(ps.m), g.lo, g.hi,
+                    self.H, self.n, self.qc, self.normw, ps.rho)
+            return None
+        n, cfg = ps.n_owned, self.cfg
+        status = np.empty(n, np.int8)
+        iters = np.empty(n, np.int32)
+        density_adaptive(n, ps.x, ps.kind, ps.m, g.sorted(ps.x), g.sorted(ps.m), g.lo, g.hi,
+                         self.sigma, self.n, self.qc, self.gc, self.qcb, self.gcb,
+                         self.high_order, self.eta_d, cfg.h_tol, cfg.h_iter_max,
+                         self.h_search, ps.H, ps.rho, ps.zeta, status, iters)
+        return {"status": status, "iters": iters}
 
     def eos(self, ps) -> None:
         """Stage 'eos': ideal gas p = (gamma - 1) rho e, c = sqrt(gamma p / rho), owned
@@ -187,15 +219,18 @@ class CPUBackend:
         srt = g.sorted
         common = (srt(ps.x), srt(ps.v), srt(ps.e), srt(ps.m), srt(ps.rho), srt(ps.p), srt(ps.c),
                   g.lo, g.hi)
+        Hs = srt(ps.H)
         if cfg.scheme == "KD":
             self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.kind, g.me, *common,
                             self.H, self.n, self.gc, self.normf, cfg.av, cfg.alpha, cfg.beta,
                             cfg.eps, cfg.ac, cfg.alpha_tc, self.gc_av, self.own_av,
-                            ps.dv, ps.de, vsig)
+                            self.adaptive, ps.H, ps.zeta, Hs, srt(ps.zeta), self.sigma,
+                            self.gcb, self.high_order, ps.dv, ps.de, vsig)
             return {"vsig": vsig}
         S = np.empty(n)
         self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.m, ps.kind, g.me, *common,
                         self.H, self.n, self.qc, self.gc, self.normw, self.normf, self.w0,
                         cfg.av, cfg.alpha, cfg.beta, cfg.eps, cfg.ac, cfg.alpha_tc,
-                        cfg.eps_df, cfg.s_floor, cfg.df_norm == "moment", self.gc_av, ps.dv, ps.de, vsig, S)
+                        cfg.eps_df, cfg.s_floor, cfg.df_norm == "moment", self.gc_av,
+                        self.adaptive, ps.H, Hs, self.sigma, ps.dv, ps.de, vsig, S)
         return {"vsig": vsig, "S": S}

@@ -9,10 +9,11 @@ Contracts (ps is a :class:`psph.particles.ParticleSet`):
     before: owned particles anywhere (after a drift, or after new cuts); halos ignored.
     after:  positions wrapped into the box on periodic axes; every particle is owned by
             the rank of its slab; ids, fields, dv, de travel with it; no halos.
-``exchange_halos(ps)``
+``exchange_halos(ps, width=H)``
     before: no halos; owned particles inside this rank's slab.
     after:  ``[n_owned, n)`` holds a copy, with all fields, of every particle (own or
-            other ranks', periodic images included) within H of this rank's slab,
+            other ranks', periodic images included) within ``width`` of this rank's
+            slab (H, or the adaptive search radius: at least every H_a near the cut),
             positions shifted by the box length where it came across a periodic face.
             The send/receive plan is kept for ``update_halos``. A slab thinner than H
             simply sends to several ranks.
@@ -120,10 +121,16 @@ class Domain:
         return int(len(leaving_dest))
 
     # -- halos -------------------------------------------------------------------
-    def exchange_halos(self, ps) -> None:
+    def exchange_halos(self, ps, width=None) -> None:
         """Build the halo plan and fill the halos (see the module contract)."""
         assert ps.n == ps.n_owned, "exchange_halos needs a set without halos"
-        H, size, me = self.H, self.comm.size, self.comm.rank
+        H = self.H if width is None else float(width)
+        for a in range(self.dim):
+            if self.periodic[a] and self.L[a] <= 2 * H:
+                raise ValueError(f"periodic axis {a} is {self.L[a]:g} long, it must be longer "
+                                 f"than twice the halo width {H:g} (2 H)")
+        self.width = H
+        size, me = self.comm.size, self.comm.rank
         xp = ps.xp
         x0 = ps.x[:, 0]
         shifts = [0.0]
@@ -179,8 +186,8 @@ class Domain:
                 continue
             xp = ps.xp
             xa = ps.x[:, a]
-            for s, near in ((self.L[a], xa < self.lo[a] + self.H),
-                            (-self.L[a], xa >= self.hi[a] - self.H)):
+            for s, near in ((self.L[a], xa < self.lo[a] + self.width),
+                            (-self.L[a], xa >= self.hi[a] - self.width)):
                 src = xp.flatnonzero(near)
                 img = ps.subset(src)
                 img["x"][:, a] += s

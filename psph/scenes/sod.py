@@ -29,7 +29,10 @@ def tube_particles(cfg, u_l=0.0, u_r=0.0):
     particles; rho, p, e, v of the table (rho of fluid particles is recomputed by the
     density summation)."""
     m = 1.0 / cfg.n_sph
-    lo, hi = -cfg.buffer * cfg.H, 1.0 + cfg.buffer * cfg.H
+    Hb = cfg.H  # the buffer is `buffer` support radii wide: H, or the sparser state's H_a
+    if cfg.get("h_mode") == "adaptive":
+        Hb = max(Hb, 0.5 * cfg.n_ngb * m / min(cfg.rho_l, cfg.rho_r))
+    lo, hi = -cfg.buffer * Hb, 1.0 + cfg.buffer * Hb
     dxl, dxr = m / cfg.rho_l, m / cfg.rho_r
     xl = cfg.x0 - dxl * (np.arange(int(np.ceil((cfg.x0 - lo) / dxl))) + 0.5)
     xr = cfg.x0 + dxr * (np.arange(int(np.ceil((hi - cfg.x0) / dxr))) + 0.5)
@@ -49,7 +52,7 @@ class Sod(Scene):
     name = "sod"
     dim = 1
     summary = "Sod shock tube, 1D, exact Riemann solution"
-    defaults = {"H": 0.02, "dt": 1e-4, "t_end": 0.2}
+    defaults = {"H": 0.02, "dt": 1e-4, "t_end": 0.2, "h_mode": "adaptive"}
     params = (
         Param("n_sph", 2000, "particles per unit length at unit density (m = 1 / n_sph)", int,
               minimum=1, strict_min=True),
@@ -70,6 +73,30 @@ class Sod(Scene):
 
     def box(self):
         return np.array([-np.inf]), np.array([np.inf]), (False,)
+
+    @staticmethod
+    def tube_valid_until(cfg, u_l=0.0, u_r=0.0) -> float:
+        """When the outermost wave of the exact Riemann solution (Toro's wave speeds,
+        psph.exact.riemann.wave_positions) reaches the end of the fluid region: the frozen
+        buffers (``buffer`` H wide beyond [0, 1]) start at x = 0 and x = 1 and drift with
+        u_l and u_r; they hold the initial states, which are right only while no wave has
+        reached them."""
+        w = wave_positions((cfg.rho_l, u_l, cfg.p_l), (cfg.rho_r, u_r, cfg.p_r), cfg.gamma,
+                           1.0, x0=0.0)  # t = 1, x0 = 0: positions are speeds
+        s_left = min(v for k, v in w.items() if k.startswith("left"))
+        s_right = max(v for k, v in w.items() if k.startswith("right"))
+        t_l = cfg.x0 / (u_l - s_left) if u_l > s_left else np.inf
+        t_r = (1.0 - cfg.x0) / (s_right - u_r) if s_right > u_r else np.inf
+        return float(min(t_l, t_r))
+
+    @classmethod
+    def valid_until(cls, cfg) -> float:
+        return cls.tube_valid_until(cfg)
+
+    @classmethod
+    def valid_until_reason(cls, cfg) -> str:
+        return ("the fastest wave of the exact Riemann solution reaches the frozen buffer "
+                f"at x = 0 or 1 (buffer = {cfg.buffer:g} H beyond [0, 1])")
 
     @property
     def left(self):

@@ -82,3 +82,120 @@ def density(n_owned, x, kind, xs, ms, lo, hi, H, n, qc, norm, rho):
                 if r2 < H2:
                     s += ms[j] * kernel_w(np.sqrt(r2) * inv_H, n, qc)
         rho[i] = s * norm
+
+
+@njit(cache=True, inline="always")
+def kernel_f_h(r, h, sigma, n, gc, dim):
+    """dW/dr / r of support h at distance r (0 for r >= h): sigma (1 - q)^(n-1) G(q) / h^(d+2)."""
+    if r >= h:
+        return 0.0
+    inv = 1.0 / h
+    nf = sigma * inv * inv
+    for _ in range(dim):
+        nf *= inv
+    return kernel_f(r * inv, n, gc) * nf
+
+
+# status codes of density_adaptive, per particle
+H_OK = 0
+H_NEEDS_WIDER = 1   # the closure's root lies beyond the search radius h_search
+H_NO_CONVERGENCE = 2
+
+
+@njit(parallel=True, cache=True)
+def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb, gcb,
+                     high_order, eta_d, tol, max_iter, h_search, H, rho, zeta, status, iters):
+    """Adaptive support radius (h_mode = adaptive), density and grad-h factor of owned
+    FLUID particles (FROZEN ones keep H, rho; zeta = 0).
+
+    Closure (DESIGN.md 1b), solved with the positive base kernel W~ = CkO2 so that it
+    has exactly one root: F(h) = rho~(h) h^d - m_a eta^d = sigma sum_b m_b w~(r/h)
+    - m_a eta^d, increasing in h. Newton, F'(h) = -(sigma / h) sum_b m_b q^2 g~(q)
+    (g = H^(d+2) sigma^-1 dW/dr / r), with a bisection safeguard inside the bracket
+    [lo, hi] of the signs seen; starts from H[i] (last step's value); accepts the h
+    whose sums were formed once the Newton step is below tol h. The bracket's top is
+    h_search, the radius the grid and halos cover: a root beyond it sets status
+    H_NEEDS_WIDER (the driver widens the search and repeats).
+
+    rho_a = sum m_b W_ab(H_a) with the run's kernel (high order or not), and the
+    grad-h factor of the variational KD force (H_a depends on x through rho~_a):
+        zeta_a = sum_b m_b (d w(q) + q^2 g(q)) / T~,   T~ = -sum_b m_b q^2 g~(q)
+    so that grad_a rho_a + (d rho_a / d H_a) grad_a H_a = sum_b m_b [grad W_ab(H_a) +
+    zeta_a grad W~_ab(H_a)]; for an O2 kernel 1 + zeta_a = 1 / Omega_a (Springel &
+    Hernquist 2002; Price 2012 eq. 93). ``iters`` counts the sums formed."""
+    dim = x.shape[1]
+    for i in prange(n_owned):
+        status[i] = H_OK
+        iters[i] = 0
+        if kind[i] == FROZEN:
+            zeta[i] = 0.0
+            continue
+        target = m[i] * eta_d
+        h = min(H[i], h_search)
+        b_lo = 0.0
+        b_hi = h_search
+        hi_seen = False
+        done = False
+        sw = 0.0
+        swh = 0.0
+        tq = 0.0
+        th = 0.0
+        for it in range(max_iter):
+            iters[i] = it + 1
+            h2 = h * h
+            inv_h = 1.0 / h
+            sw = 0.0    # sum m w~(q)
+            tq = 0.0    # -sum m q^2 g~(q)
+            swh = 0.0   # sum m w(q), run's kernel
+            th = 0.0    # sum m (d w(q) + q^2 g(q)), run's kernel
+            for k in range(lo.shape[1]):
+                for j in range(lo[i, k], hi[i, k]):
+                    r2 = 0.0
+                    for a in range(dim):
+                        d = x[i, a] - xs[j, a]
+                        r2 += d * d
+                    if r2 < h2:
+                        q = np.sqrt(r2) * inv_h
+                        wb = kernel_w(q, n, qcb)
+                        gb = kernel_f(q, n, gcb)
+                        sw += ms[j] * wb
+                        tq -= ms[j] * q * q * gb
+                        if high_order:
+                            wh = kernel_w(q, n, qc)
+                            gh = kernel_f(q, n, gc)
+                            swh += ms[j] * wh
+                            th += ms[j] * (dim * wh + q * q * gh)
+            F = sigma * sw - target
+            if F < 0.0:
+                b_lo = h
+            else:
+                b_hi = h
+                hi_seen = True
+            if tq > 0.0:
+                step = -F * h / (sigma * tq)
+            else:  # no neighbour inside h: grow
+                step = h
+            if abs(step) < tol * h:
+                done = True
+                break
+            hn = h + step
+            if not (b_lo < hn < b_hi):
+                if hi_seen:
+                    hn = 0.5 * (b_lo + b_hi)
+                elif h >= h_search:
+                    break  # F < 0 at the search radius: the root lies beyond
+                else:
+                    hn = h_search if hn >= b_hi else 0.5 * (b_lo + h)
+            h = hn
+        if not done:
+            status[i] = H_NEEDS_WIDER if (not hi_seen and h >= h_search) else H_NO_CONVERGENCE
+        if not high_order:
+            swh = sw
+            th = dim * sw - tq
+        inv_h = 1.0 / h
+        norm = sigma
+        for _ in range(dim):
+            norm *= inv_h
+        H[i] = h
+        rho[i] = swh * norm
+        zeta[i] = th / tq if tq > 0.0 else 0.0

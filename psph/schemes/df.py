@@ -24,24 +24,34 @@ linear fields (the normalisation no longer matches the softened weights);
 position has r_ab = 0 and contributes nothing; a particle with no neighbour within H
 (|S_a| <= 1e-12 rho_a: S_a is set to 0) feels no DF force, while S_a < 0 (an order-6 kernel with too few
 neighbours) stops the run.
+
+Adaptive support radii (h_mode = adaptive): gather form, every DF sum of particle a
+uses W_ab(H_a) over r < H_a and S_a = rho_a - m_a W_aa(H_a) (still exact for linear
+fields on a lattice, whatever H_a); the AV and AC terms use the symmetrised gradient
+(grad W_ab(H_a) + grad W_ab(H_b)) / 2 and Hbar = (H_a + H_b) / 2 over r < max(H_a, H_b),
+as in KD.
 """
 import numpy as np
 from numba import njit, prange
 
-from .common import FROZEN, conductivity_theta, kernel_f, kernel_w, viscosity_pi
+from .common import FROZEN, conductivity_theta, kernel_f, kernel_f_h, kernel_w, viscosity_pi
 
 NAME = "DF"
 HALO_FIELDS = ("rho", "p", "c")
+HALO_FIELDS_ADAPTIVE = ("rho", "p", "c", "H")
 
 
 @njit(parallel=True, cache=True)
 def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
         H, n, qc, gc, normw, normf, w0, use_av, alpha, beta, eps, use_ac, alpha_tc,
-        eps_df, s_floor, moment_norm, gc_av, dv, de, vsig, S):
+        eps_df, s_floor, moment_norm, gc_av, adaptive, Ha_arr, Hs, sigma,
+        dv, de, vsig, S):
     """Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
     ``normf`` = sigma / H^(d+2), ``w0`` = W(0); ``gc_av`` is the kernel gradient used
-    by the AV and AC terms (the kernel's own, or the positive base kernel CkO2)."""
+    by the AV and AC terms (the kernel's own, or the positive base kernel CkO2).
+    With ``adaptive`` the support radii are ``Ha_arr`` / ``Hs`` (sorted) and H, normw,
+    normf, w0 are unused (module doc)."""
     dim = x.shape[1]
     H2 = H * H
     inv_H = 1.0 / H
@@ -51,7 +61,19 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
             dv[i, a] = 0.0
         de[i] = 0.0
         vsig[i] = 0.0
-        S[i] = rho[i] - m[i] * w0
+        Ha = Ha_arr[i] if adaptive else H
+        normw_a = normw
+        inv_Ha = inv_H
+        soft_a = soft
+        if adaptive:
+            inv_Ha = 1.0 / Ha
+            normw_a = sigma
+            for _ in range(dim):
+                normw_a *= inv_Ha
+            soft_a = eps_df * Ha * Ha
+            S[i] = rho[i] - m[i] * qc[0] * normw_a
+        else:
+            S[i] = rho[i] - m[i] * w0
         if kind[i] == FROZEN:
             continue
         g0 = 0.0   # sum m_b (p_a - p_b) r_ab W / (rho_b r^2)
@@ -81,23 +103,35 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                     dx2 = x[i, 2] - xs[j, 2]
                     r2 += dx2 * dx2
                     vr += dx2 * (v[i, 2] - vs[j, 2])
-                if r2 >= H2 or r2 == 0.0:
+                Hb = H
+                if adaptive:
+                    Hb = Hs[j]
+                    hm = max(Ha, Hb)
+                    if r2 >= hm * hm or r2 == 0.0:
+                        continue
+                elif r2 >= H2 or r2 == 0.0:
                     continue
                 r = np.sqrt(r2)
-                q = r * inv_H
-                wr = kernel_w(q, n, qc) * normw / (rhos[j] * (r2 + soft))
-                gp = ms[j] * (p[i] - ps[j]) * wr
-                g0 += gp * dx0
-                g1 += gp * dx1
-                g2 += gp * dx2
-                div += ms[j] * vr * wr
-                msum += ms[j] * wr * r2
+                q = r * inv_Ha
+                if q < 1.0:  # gather: the DF sums over r < H_a
+                    wr = kernel_w(q, n, qc) * normw_a / (rhos[j] * (r2 + soft_a))
+                    gp = ms[j] * (p[i] - ps[j]) * wr
+                    g0 += gp * dx0
+                    g1 += gp * dx1
+                    g2 += gp * dx2
+                    div += ms[j] * vr * wr
+                    msum += ms[j] * wr * r2
                 if use_av or use_ac:
-                    f = kernel_f(q, n, gc_av) * normf
+                    if adaptive:
+                        f = 0.5 * (kernel_f_h(r, Ha, sigma, n, gc_av, dim)
+                                   + kernel_f_h(r, Hb, sigma, n, gc_av, dim))
+                    else:
+                        f = kernel_f(q, n, gc_av) * normf
                     rhobar = 0.5 * (rho[i] + rhos[j])
                     h = 0.0
                     if use_av:
-                        pi_ab = viscosity_pi(vr, r2, H, eps, alpha, beta, 0.5 * (c[i] + cs[j]), rhobar)
+                        pi_ab = viscosity_pi(vr, r2, 0.5 * (Ha + Hb), eps, alpha, beta,
+                                             0.5 * (c[i] + cs[j]), rhobar)
                         coef = ms[j] * pi_ab * f
                         a0 -= coef * dx0
                         a1 -= coef * dx1
