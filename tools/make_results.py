@@ -3,6 +3,8 @@ starts with an HTML comment holding the command that made it) and the text secti
 docs/results_text/*.md (hand-written conclusions, each naming its own commands).
 
     python tools/make_results.py
+
+(``python tools/tables.py`` rewrites the tables from the CSVs and then this page.)
 """
 from __future__ import annotations
 
@@ -21,10 +23,17 @@ SECTIONS = [
     ("DF regularisation: df_norm = moment, eps_df = 0.05", "sod_df_reg_df_norm_moment_eps_df_0.05.md"),
     ("DF with av_kernel = base", "sod_df_reg_av_kernel_base.md"),
     ("Stability suite: hard cases x kernels x schemes", "stability.md"),
+    ("Convergence on the smooth sound wave: kernels x schemes x h_mode", "convergence.md"),
 ]
 
 
-def main():
+def assemble(read=None) -> str:
+    """The page's text; ``read(name)`` gives the text of docs/NAME or None (default: the
+    files as they are; tools/tables.py passes the tables it would write)."""
+    if read is None:
+        def read(name):
+            f = DOCS / name
+            return f.read_text() if f.exists() else None
     out = ["# psph results", "",
            "Made by `python tools/make_results.py` from the tables the tools wrote; the "
            "command that made each table is given under it. CPU numbers are from the "
@@ -32,15 +41,18 @@ def main():
     for path in sorted((DOCS / "results_text").glob("*.md")):
         out += [path.read_text().strip(), ""]
     for title, name in SECTIONS:
-        f = DOCS / name
-        if not f.exists():
+        text = read(name)
+        if text is None:
             continue
-        text = f.read_text()
         m = re.match(r"<!-- made by: (.*?) -->\n", text)
         cmd = m.group(1).strip() if m else "(unknown)"
         table = text[m.end():] if m else text
         out += [f"## {title}", "", table.strip(), "", f"Command: `{cmd}`", ""]
-    (DOCS / "RESULTS.md").write_text("\n".join(out))
+    return "\n".join(out)
+
+
+def main():
+    (DOCS / "RESULTS.md").write_text(assemble())
     print(DOCS / "RESULTS.md")
 
 

@@ -4,18 +4,23 @@
 
 Each run uses the scene's defaults plus the --set values; a run that fails is reported
 with the step and the reason. Prints a markdown table (and writes CSV / markdown files
-when asked)."""
+when asked). The table is rendered by ``tools/tables.py`` (which also rewrites the
+published tables from the stored CSVs)."""
 from __future__ import annotations
 
 import argparse
 import csv
 import sys
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from psph.config import parse_set, resolve
 from psph.driver import Simulation, SimulationFailure
 from psph.kernels import KERNELS
 from psph.scenes import get_scene
+from tables import fmt, sod_table, table_file  # noqa: E402  (the one table renderer)
 
 
 def run_one(scene_name, kernel, scheme, sets):
@@ -36,20 +41,6 @@ def run_one(scene_name, kernel, scheme, sets):
             "energy_rel_drift": m["conservation"]["energy_rel_drift"]}
 
 
-def short_failure(status):
-    """'failed: step N (t = T): particle ... has VALUES; ...' -> 'fails t = T: VALUES'."""
-    import re
-    m = re.match(r"failed: step (\d+) \(t = ([^)]*)\): .* has (.*?)(?: dv = .*)?; \d+ particle", status)
-    if not m:
-        return status[:80]
-    what = m.group(3).split(" (")[0].split(", e =")[0]
-    return f"fails at step {m.group(1)}, t = {m.group(2)}: {what}"
-
-
-def fmt(v, spec=".2e"):
-    return "" if v is None else format(v, spec)
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scene", default="sod")
@@ -67,20 +58,13 @@ def main(argv=None):
             rows.append(r)
             print(f"{scheme} {kernel}: {r['status'][:120]} L1_rho={fmt(r.get('L1_rho'))} "
                   f"({r['wall_s']:.1f} s)", file=sys.stderr, flush=True)
-    head = ("| scheme | kernel | L1(rho) | L1(v) | L1(p) | L1(e) | max p/p* | max dv/u* "
-            "| energy drift | status |\n|---|---|---|---|---|---|---|---|---|---|")
-    lines = [head]
-    for r in rows:
-        st = "ok" if r["status"] == "ok" else short_failure(r["status"])
-        lines.append(f"| {r['scheme']} | {r['kernel']} | {fmt(r.get('L1_rho'))} | {fmt(r.get('L1_v'))} "
-                     f"| {fmt(r.get('L1_p'))} | {fmt(r.get('L1_e'))} | {fmt(r.get('contact_p_overshoot'), '.3f')} "
-                     f"| {fmt(r.get('post_shock_dv_max_rel'), '.3f')} | {fmt(r.get('energy_rel_drift'))} | {st} |")
-    table = "\n".join(lines)
+    table = sod_table(rows)
     print(table)
     if args.md:
-        with open(args.md, "w") as f:
-            f.write(f"<!-- made by: python tools/sod_table.py --scene {args.scene} "
-                    + " ".join(f"--set {s}" for s in args.set) + " -->\n" + table + "\n")
+        cmd = " ".join([f"python tools/sod_table.py --scene {args.scene}"]
+                       + [f"--set {s}" for s in args.set]
+                       + ([f"--csv {args.csv}"] if args.csv else []))
+        Path(args.md).write_text(table_file(cmd, table))
     if args.csv:
         keys = sorted({k for r in rows for k in r})
         with open(args.csv, "w", newline="") as f:
