@@ -542,12 +542,18 @@ def progress_bar(cfg, comm):
 
 
 def install_stop_signals(sim) -> None:
-    """SIGTERM and SIGUSR1 (what SLURM sends before a time limit, see jobs/) ask the run
-    to write ``snap_restart.h5`` at the end of the current step and exit 0."""
+    """SIGTERM and SIGUSR1 (what SLURM sends before a time limit, see jobs/) and SIGINT
+    (Ctrl-C) ask the run to write ``snap_restart.h5`` at the end of the current step and
+    stop, with the summary; ``sim.stop_signal`` holds the signal (psph.run exits 0 for
+    SIGTERM / SIGUSR1, 130 for SIGINT). A second SIGINT while stopping is the default
+    KeyboardInterrupt."""
     import signal
 
     def handler(signum, frame):
+        if signum == signal.SIGINT and sim.stop_signal == signal.SIGINT:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            raise KeyboardInterrupt
         sim.stop_signal = signum
 
-    for sig in (signal.SIGTERM, signal.SIGUSR1):
+    for sig in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
         signal.signal(sig, handler)

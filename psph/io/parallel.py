@@ -204,6 +204,17 @@ def write(path, ps, comm, attrs: dict, mode: str = "auto", xdmf: bool = True,
     return Written(path, mode, n_total, n_total * _row_bytes(dim), seconds)
 
 
+#: rows of one HDF5 chunk (each chunk carries a fletcher32 checksum, verified on read)
+CHUNK_BYTES = 1 << 20
+
+
+def _chunks(shape) -> tuple:
+    """Chunk shape of a snapshot dataset: whole rows, about CHUNK_BYTES per chunk."""
+    row = int(np.prod(shape[1:])) if len(shape) > 1 else 1
+    rows = max(1, min(int(shape[0]), CHUNK_BYTES // (8 * row)))
+    return (rows,) + tuple(shape[1:])
+
+
 def _write_plain(target: Path, data: dict, attrs: dict, fsync: bool) -> None:
     """One plain HDF5 file with ``data`` and ``attrs``, written as .tmp and renamed."""
     import h5py
@@ -211,7 +222,9 @@ def _write_plain(target: Path, data: dict, attrs: dict, fsync: bool) -> None:
     with h5py.File(tmp, "w") as f:
         g = f.create_group("particles")
         for k in SNAPSHOT_FIELDS:
-            g.create_dataset(k, data=data[k], fill_time="never")
+            a = data[k]
+            g.create_dataset(k, data=a, fill_time="never", fletcher32=a.size > 0,
+                             chunks=_chunks(a.shape) if a.size else None)
         _set_attrs(f, attrs)
     if fsync:
         _fsync(tmp)
@@ -253,8 +266,12 @@ def _write_mpio(path, data, counts, offset, meta, comm, fsync):
     with h5py.File(tmp, "w", driver="mpio", comm=comm.comm,
                    alignment_threshold=1 << 20, alignment_interval=1 << 20) as f:
         g = f.create_group("particles")
+        # chunked with fletcher32 checksums (HDF5 >= 1.10.2 writes filtered datasets
+        # collectively); every rank passes the same shape and chunks
         dsets = {k: g.create_dataset(k, shape=_shape(k, n_total, dim), dtype=_dtype(k),
-                                     fill_time="never") for k in SNAPSHOT_FIELDS}
+                                     fill_time="never", fletcher32=n_total > 0,
+                                     chunks=_chunks(_shape(k, n_total, dim)) if n_total else None)
+                 for k in SNAPSHOT_FIELDS}
         _set_attrs(f, meta)  # collective metadata: identical on every rank (bcast)
         for k, d in dsets.items():
             a = data[k]

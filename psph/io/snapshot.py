@@ -159,6 +159,29 @@ def open_snapshot(path, deep: bool = True):
     return f, n, dim
 
 
+def verify_snapshot(path, chunk_rows: int = 1 << 20) -> None:
+    """Read every dataset of the snapshot ``path`` once, so that HDF5 checks the
+    fletcher32 checksum of every chunk (snapshots written by psph >= 0.1 carry them;
+    older ones have none to check); check the values are what a state can hold (finite
+    x, m > 0). Raises SnapshotError with one line naming the dataset."""
+    f, n, _ = open_snapshot(path, deep=True)
+    name = repr(str(path))
+    with f:
+        g = f["particles"]
+        for k in SNAPSHOT_FIELDS:
+            d = g[k]
+            for a in range(0, max(n, 1), chunk_rows):
+                try:
+                    block = d[a: a + chunk_rows]
+                except (OSError, ValueError, RuntimeError) as exc:
+                    raise SnapshotError(f"{name}: particles/{k} is corrupt (rows {a} to "
+                                        f"{min(a + chunk_rows, n) - 1}: {_one_line(exc)})") from None
+                if k == "x" and not np.isfinite(block).all():
+                    raise SnapshotError(f"{name}: particles/x holds non-finite positions")
+                if k == "m" and not (block > 0).all():
+                    raise SnapshotError(f"{name}: particles/m holds non-positive masses")
+
+
 def read_snapshot(path) -> dict:
     """Read a snapshot of any write mode into a dict of arrays (``x``, ``v``, ``m``,
     ``rho``, ``e``, ``p``, ``id``, ``kind``) plus ``attrs`` (``config`` decoded from

@@ -135,16 +135,73 @@ def _launched_by_mpi() -> bool:
                                    "PMIX_RANK", "MPI_LOCALNRANKS", "SLURM_PROCID"))
 
 
+class MPILaunchError(RuntimeError):
+    """Started by an MPI launcher with several ranks, but this process cannot see them
+    (no mpi4py, or an mpi4py of another MPI library): every process would run the whole
+    problem and write the same files. The message is one line."""
+
+
+def launcher_ranks() -> tuple[int, str] | None:
+    """(rank count, the variable that says so) when the environment shows a parallel
+    launch of more than one process: Open MPI (OMPI_COMM_WORLD_SIZE), MPICH / Intel MPI
+    (PMI_SIZE, MPI_LOCALNRANKS), PMIx (PMIX_RANK > 0), SLURM's srun
+    (SLURM_STEP_NUM_TASKS, or SLURM_NTASKS with SLURM_PROCID and SLURM_STEP_ID: a step,
+    not the batch script itself, which also has SLURM_PROCID = 0); None otherwise."""
+    env = os.environ
+
+    def num(k):
+        try:
+            return int(env[k])
+        except (KeyError, ValueError):
+            return None
+
+    for k in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "MPI_LOCALNRANKS"):
+        n = num(k)
+        if n is not None and n > 1:
+            return n, f"{k}={n}"
+    for k in ("PMIX_RANK", "PMI_RANK", "OMPI_COMM_WORLD_RANK"):
+        r = num(k)
+        if r is not None and r > 0:  # a rank above 0: at least r + 1 processes
+            return r + 1, f"{k}={r}"
+    if "SLURM_PROCID" in env:
+        n = num("SLURM_STEP_NUM_TASKS")
+        if n is not None and n > 1:
+            return n, f"SLURM_STEP_NUM_TASKS={n}"
+        n = num("SLURM_NTASKS")
+        if n is not None and n > 1 and "SLURM_STEP_ID" in env and \
+                env.get("SLURM_STEP_ID") not in ("batch", "extern", "4294967294"):
+            return n, f"SLURM_NTASKS={n}"
+    return None
+
+
 def get_comm():
     """MPIComm when started by an MPI launcher with mpi4py importable and more than one
-    rank; SerialComm otherwise (nothing imports mpi4py then)."""
+    rank; SerialComm otherwise (nothing imports mpi4py then). Raises MPILaunchError when
+    the launcher started several processes that MPI does not join (mpi4py missing, or
+    reporting one rank): they would be independent serial copies writing the same
+    files."""
     if not _launched_by_mpi():
         return SerialComm()
+    launch = launcher_ranks()
     try:
         from mpi4py import MPI
-    except ImportError:
+    except ImportError as exc:
+        if launch is not None:
+            raise MPILaunchError(
+                f"started by an MPI launcher ({launch[1]}) but mpi4py cannot be imported "
+                f"({exc}): the {launch[0]} processes would each run the whole problem and "
+                "write the same files; install mpi4py (.venv/bin/python -m pip install "
+                "mpi4py, or PSPH_EXTRAS=mpi bash scripts/setup.sh) or run without mpirun"
+            ) from None
         return SerialComm()
     if MPI.COMM_WORLD.Get_size() == 1:
+        if launch is not None:
+            raise MPILaunchError(
+                f"started by an MPI launcher ({launch[1]}) but mpi4py sees 1 rank: mpi4py "
+                "is built for another MPI library than the launcher's, so the "
+                f"{launch[0]} processes would each run the whole problem and write the "
+                "same files; use the mpirun of the MPI mpi4py was built with, or rebuild "
+                "mpi4py (MPICC=mpicc pip install --no-binary=mpi4py mpi4py)")
         return SerialComm()
     return MPIComm()
 

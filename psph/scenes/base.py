@@ -54,6 +54,19 @@ class Scene:
     def validate(cls, cfg) -> None:
         """Raise ConfigError for combinations of values the scene cannot run."""
 
+    @classmethod
+    def valid_until(cls, cfg) -> float:
+        """The latest time up to which the scene's setup models its problem (e.g. until
+        the fastest wave reaches a frozen buffer); ``t_end`` past it is refused by
+        ``python -m psph.run`` on a fresh run and on a restart. ``cfg`` is the config the
+        particles were built from (on a restart: the snapshot's). Default: no limit."""
+        return float("inf")
+
+    @classmethod
+    def valid_until_reason(cls, cfg) -> str:
+        """A few words saying what sets :meth:`valid_until` (for the error message)."""
+        return "the scene's setup stops modelling the problem"
+
     # geometry ---------------------------------------------------------------------
     def box(self):
         """(lo, hi, periodic) per axis; lo/hi may be +-inf on open axes."""

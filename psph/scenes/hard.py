@@ -90,6 +90,16 @@ class RiemannTube(Scene):
     def box(self):
         return np.array([-np.inf]), np.array([np.inf]), (False,)
 
+    @classmethod
+    def valid_until(cls, cfg) -> float:
+        from .sod import Sod
+        return Sod.tube_valid_until(cfg, cfg.u_l, cfg.u_r)
+
+    @classmethod
+    def valid_until_reason(cls, cfg) -> str:
+        return ("the fastest wave of the exact Riemann solution reaches a frozen buffer "
+                f"(buffer = {cfg.buffer:g} H beyond [0, 1], drifting with u_l, u_r)")
+
     @property
     def left(self):
         return (self.cfg.rho_l, self.cfg.u_l, self.cfg.p_l)
@@ -252,6 +262,18 @@ class Noh(Scene):
     @classmethod
     def validate(cls, cfg):
         _check_gamma(cfg)
+
+    @classmethod
+    def valid_until(cls, cfg) -> float:
+        """The inflow reaching x0 runs out when the frozen pistons (which move with the
+        inflow, starting ``reach`` - ``buffer`` H from x0, ``reach`` built from the t_end
+        the particles were made for) enter the metric window [0, 1]: t_end + H / u0."""
+        return float(cfg.t_end + cfg.H / cfg.u0)
+
+    @classmethod
+    def valid_until_reason(cls, cfg) -> str:
+        return (f"the frozen pistons enter the window [0, 1] (the set is built for "
+                f"t_end = {cfg.t_end:g}; start a new run with a larger t_end instead)")
 
     def box(self):
         return np.array([-np.inf]), np.array([np.inf]), (False,)

@@ -85,6 +85,21 @@ class ShuOsher(Scene):
     def box(self):
         return np.array([-np.inf]), np.array([np.inf]), (False,)
 
+    @classmethod
+    def valid_until(cls, cfg) -> float:
+        """The earlier of: the frozen piston at the left end (inner edge at
+        X_LEFT + buffer H, moving with the inflow U_L) entering the window [-5, 5]; the
+        Mach-3 shock (speed rho_L U_L / (rho_L - 1) from mass conservation, 3.55) reaching
+        the frozen buffer at x = 5."""
+        t_piston = (-5.0 - (X_LEFT + cfg.buffer * cfg.H)) / U_L
+        t_shock = (X_RIGHT - X_SHOCK) / (RHO_L * U_L / (RHO_L - 1.0))
+        return float(min(t_piston, t_shock))
+
+    @classmethod
+    def valid_until_reason(cls, cfg) -> str:
+        return ("the frozen inflow piston at the left end enters the window [-5, 5] "
+                "(or the shock reaches the frozen buffer at x = 5)")
+
     def initial_particles(self):
         cfg = self.cfg
         m = 1.0 / cfg.n_sph

@@ -122,6 +122,21 @@ class SodSpherical(Scene):
     def support_radius(self) -> float:
         return self.cfg.H
 
+    @classmethod
+    def valid_until(cls, cfg) -> float:
+        """The outgoing shock reaching the frozen shell at r_fluid, bounded by the planar
+        shock speed of the same states (a diverging shock is slower: the bound is safe)."""
+        from ..exact.riemann import wave_positions
+        w = wave_positions((cfg.rho_in, 0.0, cfg.p_in), (cfg.rho_out, 0.0, cfg.p_out),
+                           cfg.gamma, 1.0, x0=0.0)
+        s = max(v for k, v in w.items() if k.startswith("right"))
+        return float((cfg.r_fluid - cfg.r0) / s) if s > 0 else float("inf")
+
+    @classmethod
+    def valid_until_reason(cls, cfg) -> str:
+        return (f"the outgoing shock (at most the planar shock speed) reaches the frozen "
+                f"shell at r_fluid = {cfg.r_fluid:g}")
+
     @property
     def spacings(self):
         """(dx_in, dx_out): equal masses rho_in dx_in^3 = rho_out dx_out^3."""
