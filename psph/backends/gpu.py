@@ -80,7 +80,7 @@ def _c_list(coefs) -> str:
 
 
 def _prefix(dim, nsub=2, dtype=None, kernel=None, av=None, ac=None, compact=False,
-            cap=32, av_kernel="same", df_norm="S") -> str:
+            cap=32, av_kernel="same", df_norm="S", adaptive=False) -> str:
     """The #define lines of one module: the grid needs DIM and NSUB only, density adds
     the float type and kernel, the rhs adds the AV and AC switches."""
     if dim not in (1, 2, 3):
@@ -110,7 +110,15 @@ def _prefix(dim, nsub=2, dtype=None, kernel=None, av=None, ac=None, compact=Fals
             f"#define KERNEL_QC {_c_list(qc)}",
             f"#define KERNEL_NG {len(gc)}",
             f"#define KERNEL_GC {_c_list(gc)}",
+            f"#define KERNEL_Q0 {float(qc[0])!r}",
+            f"#define ADAPTIVE {1 if adaptive else 0}",
+            f"#define HIGH_ORDER {0 if kernel.name.endswith('O2') else 1}",
         ]
+        if adaptive:  # the closure's base kernel CkO2
+            from ..kernels import get_kernel
+            _, _, qcb, gcb = get_kernel(kernel.name[:3] + "2", kernel.dim).packed()
+            lines += [f"#define KERNEL_NQB {len(qcb)}", f"#define KERNEL_QCB {_c_list(qcb)}",
+                      f"#define KERNEL_NGB {len(gcb)}", f"#define KERNEL_GCB {_c_list(gcb)}"]
     if av is not None:
         own_av, gc_av = av_gradient(kernel, av_kernel)
         if df_norm not in ("S", "moment"):
@@ -137,20 +145,21 @@ def av_gradient(kernel, av_kernel="same"):
 
 
 def build_sources(dim, kernel_name, scheme, av, ac, dtype="float64", nsub=2,
-                  compact=False, av_kernel="same", df_norm="S") -> dict:
+                  compact=False, av_kernel="same", df_norm="S", adaptive=False) -> dict:
     """The specialised CUDA sources ``{"grid", "density", "rhs"}`` (strings) of one
     configuration. Needs neither CuPy nor a device. ``compact``: the neighbour walk
-    with per-lane lists (see common.cuh); ``av_kernel``, ``df_norm``: the config keys."""
+    with per-lane lists (see common.cuh); ``av_kernel``, ``df_norm``: the config keys;
+    ``adaptive``: h_mode = adaptive."""
     from ..kernels import get_kernel
 
     if scheme not in ("KD", "DF"):
         raise ValueError(f"scheme={scheme!r}; allowed: KD, DF")
     kernel = get_kernel(kernel_name, dim)
     grid = _prefix(dim, nsub) + _read(SOURCE_FILES["grid"])
-    density = (_prefix(dim, nsub, dtype, kernel, compact=compact)
+    density = (_prefix(dim, nsub, dtype, kernel, compact=compact, adaptive=adaptive)
                + _inline_common(_read(SOURCE_FILES["density"])))
     rhs = (_prefix(dim, nsub, dtype, kernel, bool(av), bool(ac), compact=compact,
-                   av_kernel=av_kernel, df_norm=df_norm)
+                   av_kernel=av_kernel, df_norm=df_norm, adaptive=adaptive)
            + _inline_common(_read(SOURCE_FILES[scheme])))
     return {"grid": grid, "density": density, "rhs": rhs}
 
@@ -192,13 +201,14 @@ def _compile_cached(src, name, options):
 
 
 def compile_sources(dim, kernel_name, scheme, av, ac, dtype, arch="sm_90", nsub=2,
-                    fmad=True, compact=False, av_kernel="same", df_norm="S") -> dict:
+                    fmad=True, compact=False, av_kernel="same", df_norm="S",
+                    adaptive=False) -> dict:
     """Build the specialised sources of one configuration and compile each with NVRTC
     for ``arch``, WITHOUT a device (CI proves the sources compile this way). Returns the
     sources as :func:`build_sources` does; raises :class:`NVRTCCompileError` with the
     NVRTC log on error. Identical sources are compiled once per process."""
     srcs = build_sources(dim, kernel_name, scheme, av, ac, dtype, nsub, compact, av_kernel,
-                         df_norm)
+                         df_norm, adaptive)
     opts = nvrtc_options(fmad) + (f"--gpu-architecture={arch}",)
     for name, src in srcs.items():
         _compile_cached(src, f"{name}.cu", opts)
@@ -299,9 +309,13 @@ class GPUBackend:
         self.w0 = kernel.w0(self.H)
         self.nrows = (2 * self.nsub + 1) ** (d - 1)
         self.compact = compact
+        self.adaptive = cfg.get("h_mode", "fixed") == "adaptive"
+        if self.adaptive:
+            from .cpu import eta_d
+            self.eta_d = eta_d(cfg, d)
         srcs = build_sources(d, kernel.name, cfg.scheme, cfg.av, cfg.ac, self.dtype, self.nsub,
-                             compact, getattr(cfg, "av_kernel", "same"),
-                             getattr(cfg, "df_norm", "S"))
+                             compact, cfg.get("av_kernel", "same"), cfg.get("df_norm", "S"),
+                             self.adaptive)
         opts = nvrtc_options(fmad)
         rhs_opts = opts + ((f"--maxrregcount={int(maxrreg)}",) if maxrreg else ())
         self._mod = {k: _module(src, rhs_opts if k == "rhs" else opts) for k, src in srcs.items()}
@@ -345,11 +359,13 @@ class GPUBackend:
         return self.real(v)
 
     # -- stages --------------------------------------------------------------------
-    def neighbours(self, ps) -> None:
-        """Stage 'neighbours': sort all particles by cell and build the occupied-cell
-        tables and their key ranges (see the module doc)."""
+    def neighbours(self, ps, h_search=None) -> None:
+        """Stage 'neighbours': sort all particles by cell (cells of size H / NSUB, or
+        h_search / NSUB in adaptive mode, h_search >= every H_a) and build the
+        occupied-cell tables and their key ranges (see the module doc)."""
         cp = self.cp
         self.grid = None  # free the old tables first
+        self.h_search = self.H if h_search is None else float(h_search)
         x = self._dev(ps.x, cp.float64)
         n, dim = x.shape
         n_owned = ps.n_owned
@@ -366,7 +382,7 @@ class GPUBackend:
         self._f("grid", "bbox_partial")((nb,), (256,), (np.int64(n), x, part))
         part = part.get()
         xmin, xmax = part[:, 0].min(axis=0), part[:, 1].max(axis=0)
-        cell = self.H / self.nsub
+        cell = self.h_search / self.nsub
         nc = np.floor((xmax - xmin) / cell).astype(np.int64) + 1
         if np.any(nc > MAX_CELLS_PER_AXIS):
             raise RuntimeError(f"particles span {int(nc.max())} cells of size H/{self.nsub} "
@@ -406,15 +422,33 @@ class GPUBackend:
                      *self._xmin3(), P)
         return P
 
-    def density(self, ps) -> None:
-        """Stage 'density': rho of owned fluid particles (frozen ones keep theirs)."""
+    def density(self, ps):
+        """Stage 'density': rho of owned fluid particles (frozen ones keep theirs); in
+        adaptive mode also H_a, zeta_a and the per-particle closure ``status`` and
+        ``iters`` (as :meth:`psph.backends.cpu.CPUBackend.density`)."""
         g, cp = self.grid, self.cp
         P = self._gather_pos(ps)
         kind = self._dev(ps.kind, cp.uint8)
         rho = self._dev(ps.rho, cp.float64)
-        self._launch("density", "density", g.n, np.int64(g.n), np.int64(g.n_owned), g.order,
-                     kind, P, g.scell, g.ranges, self._r(self.H), self._r(self.normw), rho)
-        self._write_back(ps, "rho", rho, g.n_owned)
+        if not self.adaptive:
+            self._launch("density", "density", g.n, np.int64(g.n), np.int64(g.n_owned), g.order,
+                         kind, P, g.scell, g.ranges, self._r(self.H), self._r(self.normw), rho)
+            self._write_back(ps, "rho", rho, g.n_owned)
+            return None
+        n, cfg = g.n_owned, self.cfg
+        H = self._dev(ps.H, cp.float64)
+        zeta = self._dev(ps.zeta, cp.float64)
+        status = cp.zeros(n, cp.int8)
+        iters = cp.zeros(n, cp.int32)
+        self._launch("density", "density_adaptive", g.n, np.int64(g.n), np.int64(n), g.order,
+                     kind, P, g.scell, g.ranges, self._r(self.sigma), self._r(self.eta_d),
+                     self._r(cfg.h_tol), np.int32(cfg.h_iter_max), self._r(self.h_search),
+                     H, rho, zeta, status, iters)
+        for name, dev in (("rho", rho), ("H", H), ("zeta", zeta)):
+            self._write_back(ps, name, dev, n)
+        if self._on_host(ps):
+            return {"status": status.get(), "iters": iters.get()}
+        return {"status": status, "iters": iters}
 
     def eos(self, ps) -> None:
         """Stage 'eos': ideal gas p = (gamma - 1) rho e, c = sqrt(gamma p / rho), owned
@@ -434,12 +468,14 @@ class GPUBackend:
         P = cp.empty((g.n, 4), self.real)
         V = cp.empty((g.n, 4), self.real)
         T = cp.empty((g.n, 4), self.real)
+        HZ = cp.empty((g.n if self.adaptive else 1, 2), self.real)
         f64 = cp.float64
         self._launch("rhs", "gather_rhs", g.n, np.int64(g.n), g.order,
                      self._dev(ps.x, f64), self._dev(ps.v, f64), self._dev(ps.m, f64),
                      self._dev(ps.e, f64), self._dev(ps.rho, f64), self._dev(ps.p, f64),
-                     self._dev(ps.c, f64), *self._xmin3(), P, V, T)
-        return P, V, T
+                     self._dev(ps.c, f64), self._dev(ps.H, f64), self._dev(ps.zeta, f64),
+                     *self._xmin3(), P, V, T, HZ)
+        return P, V, T, HZ
 
     def rhs(self, ps) -> dict:
         """Stage 'rhs': fill the owned rows of ps.dv, ps.de; return per-particle
@@ -451,7 +487,7 @@ class GPUBackend:
         if ps.dv.shape[0] < n or ps.de.shape[0] < n:
             raise ValueError(f"ps.dv / ps.de hold {ps.dv.shape[0]} / {ps.de.shape[0]} rows, "
                              f"the owned particles are {n}")
-        P, V, T = self._gather_rhs(ps)
+        P, V, T, HZ = self._gather_rhs(ps)
         # the kernels write rows [0, n_owned) only: straight into a contiguous cupy
         # ps.dv / ps.de, else into device buffers copied back below
         if not host and ps.dv.flags.c_contiguous and ps.dv.dtype == cp.float64:
@@ -466,14 +502,17 @@ class GPUBackend:
         kind = self._dev(ps.kind, cp.uint8)
         head = (np.int64(g.n), np.int64(n), g.order, kind, P, V, T, g.scell, g.ranges)
         av = (r(cfg.alpha), r(cfg.beta), r(cfg.eps), r(cfg.alpha_tc))
+        # the walk's radius: H, or the search radius (>= every H_a) in adaptive mode
+        Hw = r(self.h_search if self.adaptive else self.H)
         if self.scheme_name == "KD":
-            self._launch("rhs", "rhs_kd", g.n, *head, r(self.H), r(self.normf), *av,
-                         dv, de, vsig)
+            self._launch("rhs", "rhs_kd", g.n, *head, Hw, r(self.normf), *av, HZ,
+                         r(self.sigma), dv, de, vsig)
             out = {"vsig": vsig}
         else:
             S = cp.empty(n)
-            self._launch("rhs", "rhs_df", g.n, *head, r(self.H), r(self.normw), r(self.normf),
-                         r(self.w0), *av, r(cfg.eps_df), r(cfg.s_floor), dv, de, vsig, S)
+            self._launch("rhs", "rhs_df", g.n, *head, Hw, r(self.normw), r(self.normf),
+                         r(self.w0), *av, r(cfg.eps_df), r(cfg.s_floor), HZ, r(self.sigma),
+                         dv, de, vsig, S)
             out = {"vsig": vsig, "S": S}
         if host:
             ps.dv[:n] = dv[:n].get()

@@ -21,6 +21,9 @@
 //     NROWS           number of key ranges (rows of cells) per cell: (2 NSUB + 1)^(d-1)
 //     BLOCK           threads per block of every launch
 //     NB_COMPACT, NB_CAP   neighbour walk with per-lane lists (1) or direct (0); list size
+//     ADAPTIVE        1: per-particle support radii H_a (h_mode = adaptive)
+//     HIGH_ORDER      1: the kernel is O4/O6 (its base kernel CkO2 differs from it)
+//     KERNEL_NQB, KERNEL_QCB, KERNEL_NGB, KERNEL_GCB   Q and G of the base kernel CkO2
 // and it inlines this file where a .cu file says #include "common.cuh".
 //
 // Neighbours: the particles are sorted by cell key (psph/backends/grid.cu). Thread t
@@ -38,6 +41,11 @@ typedef long long i64;
 //   P = (x, y, z, m)   V = (vx, vy, vz, e)   T = (rho, p, c, p / rho^2)
 struct __align__(4 * sizeof(real)) Vec4 {
     real x, y, z, w;
+};
+
+// adaptive: HZ = (H, zeta) of a sorted particle
+struct __align__(2 * sizeof(real)) Vec2 {
+    real x, y;
 };
 
 __device__ __forceinline__ double psqrt(double a) { return sqrt(a); }
@@ -78,6 +86,20 @@ __device__ __forceinline__ real kernel_f(real q)
     return wendland_poly<KERNEL_NG, KERNEL_N - 1>(q, gc);
 }
 
+#ifdef KERNEL_NQB  // adaptive: the base kernel CkO2 (same n and sigma)
+__device__ __forceinline__ real kernel_w_base(real q)
+{
+    const real qc[KERNEL_NQB] = KERNEL_QCB;
+    return wendland_poly<KERNEL_NQB, KERNEL_N>(q, qc);
+}
+
+__device__ __forceinline__ real kernel_f_base(real q)
+{
+    const real gc[KERNEL_NGB] = KERNEL_GCB;
+    return wendland_poly<KERNEL_NGB, KERNEL_N - 1>(q, gc);
+}
+#endif
+
 #ifdef KERNEL_NGA  // rhs modules only
 __device__ __forceinline__ real kernel_f_av(real q)
 {
@@ -87,6 +109,26 @@ __device__ __forceinline__ real kernel_f_av(real q)
     const real gc[KERNEL_NGA] = KERNEL_GCA;
     return wendland_poly<KERNEL_NGA, KERNEL_N - 1>(q, gc);
 }
+#endif
+
+#if defined(KERNEL_NGA) && defined(KERNEL_NQB)
+// dW/dr / r of support h at distance r (0 for r >= h): sigma (1 - q)^(n-1) G(q) / h^(d+2)
+// with the kernel's own G, the base kernel's or the AV kernel's (psph.schemes.common.
+// kernel_f_h, same order of operations)
+#define KERNEL_F_H(NAME, FN)                                                        \
+    __device__ __forceinline__ real NAME(real r, real h, real sigma)                \
+    {                                                                               \
+        if (r >= h)                                                                 \
+            return R(0.0);                                                          \
+        const real inv = R(1.0) / h;                                                \
+        real nf = sigma * inv * inv;                                                \
+        for (int k = 0; k < DIM; ++k)                                               \
+            nf *= inv;                                                              \
+        return FN(r * inv) * nf;                                                    \
+    }
+KERNEL_F_H(kernel_f_h, kernel_f)
+KERNEL_F_H(kernel_f_h_base, kernel_f_base)
+KERNEL_F_H(kernel_f_h_av, kernel_f_av)
 #endif
 
 __device__ __forceinline__ real viscosity_pi(real vr, real r2, real H, real eps, real alpha,
@@ -248,9 +290,12 @@ extern "C" __global__ void gather_rhs(i64 n, const i64* __restrict__ order,
                                       const double* __restrict__ e,
                                       const double* __restrict__ rho,
                                       const double* __restrict__ p,
-                                      const double* __restrict__ c, double xmin0,
+                                      const double* __restrict__ c,
+                                      const double* __restrict__ Hp,
+                                      const double* __restrict__ zeta, double xmin0,
                                       double xmin1, double xmin2, Vec4* __restrict__ P,
-                                      Vec4* __restrict__ V, Vec4* __restrict__ T)
+                                      Vec4* __restrict__ V, Vec4* __restrict__ T,
+                                      Vec2* __restrict__ HZ)
 {
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     if (t >= n)
@@ -272,4 +317,7 @@ extern "C" __global__ void gather_rhs(i64 n, const i64* __restrict__ order,
     P[t] = a;
     V[t] = b;
     T[t] = s;
+#if ADAPTIVE
+    HZ[t] = Vec2{(real)Hp[o], (real)zeta[o]};
+#endif
 }

@@ -82,3 +82,107 @@ extern "C" __global__ void count_neighbours(i64 n, i64 n_owned, const i64* __res
     nb[i] = cnt - 1;
     cand[i] = all;
 }
+
+#if ADAPTIVE
+extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __restrict__ order,
+                                            const unsigned char* __restrict__ kind,
+                                            const Vec4* __restrict__ P,
+                                            const int* __restrict__ scell,
+                                            const int2* __restrict__ ranges, real sigma,
+                                            real eta_d, real tol, int max_iter, real h_search,
+                                            double* __restrict__ Hp, double* __restrict__ rho,
+                                            double* __restrict__ zeta,
+                                            signed char* __restrict__ status,
+                                            int* __restrict__ iters)
+{
+    // psph.schemes.common.density_adaptive: the H_a closure with the base kernel
+    // (Newton, bisection safeguard, bracket top h_search), rho_a with the run's kernel
+    // and the grad-h factor zeta_a, for owned FLUID particles (FROZEN: zeta = 0).
+    // Every lane of a warp stays in the loop until all of its lanes are done.
+    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
+    const i64 i = t < n ? order[t] : n_owned;
+    const bool owned = i < n_owned;
+    const bool active = owned && kind[i] != FROZEN;
+    const Vec4 a = active ? P[t] : Vec4{};
+    const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
+    const real target = a.w * eta_d;
+    real h = active ? pmin((real)Hp[i], h_search) : R(1.0);
+    real b_lo = R(0.0), b_hi = h_search;
+    bool hi_seen = false, done = false, go = active;
+    real sw = R(0.0), tq = R(0.0), swh = R(0.0), th = R(0.0);
+    int it_count = 0;
+    for (int it = 0; it < max_iter; ++it) {
+        if (!__any_sync(0xffffffffu, go))
+            break;
+        if (go)
+            it_count = it + 1;
+        const real inv_h = R(1.0) / h;
+        sw = R(0.0);    // sum m w~(q)
+        tq = R(0.0);    // -sum m q^2 g~(q)
+        swh = R(0.0);   // sum m w(q), run's kernel
+        th = R(0.0);    // sum m (d w(q) + q^2 g(q)), run's kernel
+        for_each_neighbour<true>(go, t, a, P, rr, h * h,
+            [&](int, const Vec4& b, real, real, real, real r2) {
+                const real q = psqrt(r2) * inv_h;
+                const real wb = kernel_w_base(q);
+                const real gb = kernel_f_base(q);
+                sw += b.w * wb;
+                tq -= b.w * q * q * gb;
+#if HIGH_ORDER
+                const real wh = kernel_w(q);
+                const real gh = kernel_f(q);
+                swh += b.w * wh;
+                th += b.w * (R(DIM) * wh + q * q * gh);
+#endif
+            });
+        if (!go)
+            continue;
+        const real F = sigma * sw - target;
+        if (F < R(0.0)) {
+            b_lo = h;
+        } else {
+            b_hi = h;
+            hi_seen = true;
+        }
+        const real step = tq > R(0.0) ? -F * h / (sigma * tq) : h;
+        if (pabs(step) < tol * h) {
+            done = true;
+            go = false;
+            continue;
+        }
+        real hn = h + step;
+        if (!(b_lo < hn && hn < b_hi)) {
+            if (hi_seen) {
+                hn = R(0.5) * (b_lo + b_hi);
+            } else if (h >= h_search) {
+                go = false;  // F < 0 at the search radius: the root lies beyond
+                continue;
+            } else {
+                hn = hn >= b_hi ? h_search : R(0.5) * (b_lo + h);
+            }
+        }
+        h = hn;
+    }
+    if (!owned)
+        return;
+    if (!active) {
+        zeta[i] = 0.0;
+        status[i] = 0;
+        iters[i] = 0;
+        return;
+    }
+    status[i] = done ? 0 : ((!hi_seen && h >= h_search) ? 1 : 2);
+    iters[i] = it_count;
+#if !HIGH_ORDER
+    swh = sw;
+    th = R(DIM) * sw - tq;
+#endif
+    const real inv_h = R(1.0) / h;
+    real norm = sigma;
+    for (int k = 0; k < DIM; ++k)
+        norm *= inv_h;
+    Hp[i] = (double)h;
+    rho[i] = (double)(swh * norm);
+    zeta[i] = tq > R(0.0) ? (double)(th / tq) : 0.0;
+}
+#endif

@@ -14,6 +14,10 @@
 // replaces S_a by the moment sum M_a = rho_a sum_{b!=a} (m_b / rho_b) W_ab r^2 /
 // (r^2 + eps_df H^2). The AV and AC terms use the gradient kernel_f_av (gc_av). A pair
 // at exactly the same position has r_ab = 0 and contributes nothing.
+// ADAPTIVE (h_mode = adaptive): gather form, the DF sums of a over r < H_a with W(H_a)
+// and S_a = rho_a - m_a W_aa(H_a); AV and AC over r < max(H_a, H_b) with the mean
+// gradient and Hbar (the walk's radius H is the search radius). A particle with no
+// neighbour in its DF sums feels no DF force (S_a = 0).
 // Thread t: sorted particle t (see common.cuh); results go to ParticleSet index order[t].
 #include "common.cuh"
 
@@ -24,6 +28,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const int2* __restrict__ ranges, real H, real normw,
                                   real normf, real w0, real alpha, real beta, real eps,
                                   real alpha_tc, real eps_df, real s_floor,
+                                  const Vec2* __restrict__ HZ, real sigma,
                                   double* __restrict__ dv, double* __restrict__ de,
                                   double* __restrict__ vsig, double* __restrict__ S)
 {
@@ -37,10 +42,22 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     const Vec4 pa = owned ? P[t] : Vec4{};
     const Vec4 va = owned ? V[t] : Vec4{};
     const Vec4 ta = owned ? T[t] : Vec4{};   // rho, p, c, p / rho^2
-    real Sa = ta.x - pa.w * w0;
     const real H2 = H * H;
-    const real inv_H = R(1.0) / H;
-    const real soft = eps_df * H2;
+#if ADAPTIVE
+    const real Ha = owned ? HZ[t].x : R(1.0);
+    const real inv_Ha = R(1.0) / Ha;
+    real normw_a = sigma;
+    for (int k = 0; k < DIM; ++k)
+        normw_a *= inv_Ha;
+    const real soft_a = eps_df * Ha * Ha;
+    real Sa = ta.x - pa.w * R(KERNEL_Q0) * normw_a;
+#else
+    const real inv_Ha = R(1.0) / H;
+    const real normw_a = normw;
+    const real soft_a = eps_df * H2;
+    real Sa = ta.x - pa.w * w0;
+#endif
+    int nnb = 0;         // neighbours in the DF sums (0: isolated)
     real g0 = R(0.0);    // sum m_b (p_a - p_b) r_ab W / (rho_b r^2)
     real g1 = R(0.0);
     real g2 = R(0.0);
@@ -54,6 +71,14 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     for_each_neighbour<false>(active, t, pa, P, rr, H2,
         [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
+#if ADAPTIVE
+            const real Hb = HZ[j].x;
+            const real hm = Ha > Hb ? Ha : Hb;
+            if (r2 >= hm * hm)
+                return;
+#else
+            const real Ha = H, Hb = H;
+#endif
             const Vec4 vb = V[j];
             const Vec4 tb = T[j];
             real vr = dx0 * (va.x - vb.x);
@@ -62,21 +87,28 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
             if (DIM > 2)
                 vr += dx2 * (va.z - vb.z);
             const real r = psqrt(r2);
-            const real q = r * inv_H;
-            const real wr = kernel_w(q) * normw / (tb.x * (r2 + soft));
-            const real gp = pb.w * (ta.y - tb.y) * wr;
-            g0 += gp * dx0;
-            g1 += gp * dx1;
-            g2 += gp * dx2;
-            div += pb.w * vr * wr;
-            msum += pb.w * wr * r2;
+            const real q = r * inv_Ha;
+            if (q < R(1.0)) {  // gather: the DF sums over r < H_a
+                ++nnb;
+                const real wr = kernel_w(q) * normw_a / (tb.x * (r2 + soft_a));
+                const real gp = pb.w * (ta.y - tb.y) * wr;
+                g0 += gp * dx0;
+                g1 += gp * dx1;
+                g2 += gp * dx2;
+                div += pb.w * vr * wr;
+                msum += pb.w * wr * r2;
+            }
 #if USE_AV || USE_AC
+#if ADAPTIVE
+            const real f = R(0.5) * (kernel_f_h_av(r, Ha, sigma) + kernel_f_h_av(r, Hb, sigma));
+#else
             const real f = kernel_f_av(q) * normf;
+#endif
             const real rhobar = R(0.5) * (ta.x + tb.x);
             real h = R(0.0);
 #if USE_AV
-            const real pi_ab = viscosity_pi(vr, r2, H, eps, alpha, beta, R(0.5) * (ta.z + tb.z),
-                                            rhobar);
+            const real pi_ab = viscosity_pi(vr, r2, R(0.5) * (Ha + Hb), eps, alpha, beta,
+                                            R(0.5) * (ta.z + tb.z), rhobar);
             const real coef = pb.w * pi_ab * f;
             a0 -= coef * dx0;
             a1 -= coef * dx1;
@@ -107,8 +139,9 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
 #endif
     if (s_floor > R(0.0) && Sa < s_floor * ta.x)
         Sa = s_floor * ta.x;
-    // |S_a| at rounding level: no neighbour within H (alone in vacuum): no DF force
-    if (fabs((double)Sa) <= 1e-12 * (double)ta.x)
+    // no neighbour within H_a (alone in vacuum): no DF force (not a test on S_a: an
+    // isolated particle's rho - m W(0) is rounding noise, 1e-7 rho in float32)
+    if (nnb == 0)
         Sa = R(0.0);
     S[i] = (double)Sa;
     const real fac = (Sa != R(0.0)) ? R(DIM) / Sa : R(0.0);

@@ -22,8 +22,8 @@ linear fields (the normalisation no longer matches the softened weights);
 
 (which equals S_a on a uniform lattice when eps_df = 0). A pair at exactly the same
 position has r_ab = 0 and contributes nothing; a particle with no neighbour within H
-(|S_a| <= 1e-12 rho_a: S_a is set to 0) feels no DF force, while S_a < 0 (an order-6 kernel with too few
-neighbours) stops the run.
+(counted; S_a is set to 0) feels no DF force, while S_a <= 1e-6 rho_a with neighbours
+(an order-6 kernel with too few neighbours) stops the run.
 
 Adaptive support radii (h_mode = adaptive): gather form, every DF sum of particle a
 uses W_ab(H_a) over r < H_a and S_a = rho_a - m_a W_aa(H_a) (still exact for linear
@@ -85,6 +85,7 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         div = 0.0  # sum (m_b / rho_b) (v_ab . r_ab / r^2) W
         msum = 0.0  # sum (m_b / rho_b) W r^2 / (r^2 + eps_df H^2), for df_norm = moment
         heat = 0.0
+        nnb = 0     # neighbours in the DF sums (0: isolated)
         vmax = c[i]
         for k in range(lo.shape[1]):
             for j in range(lo[i, k], hi[i, k]):
@@ -114,6 +115,7 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                 r = np.sqrt(r2)
                 q = r * inv_Ha
                 if q < 1.0:  # gather: the DF sums over r < H_a
+                    nnb += 1
                     wr = kernel_w(q, n, qc) * normw_a / (rhos[j] * (r2 + soft_a))
                     gp = ms[j] * (p[i] - ps[j]) * wr
                     g0 += gp * dx0
@@ -148,8 +150,9 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
             Sa = rho[i] * msum
         if s_floor > 0.0 and Sa < s_floor * rho[i]:
             Sa = s_floor * rho[i]
-        # |S_a| at rounding level: no neighbour within H (alone in vacuum): no DF force
-        if abs(Sa) <= 1e-12 * rho[i]:
+        # no neighbour within H_a (alone in vacuum): no DF force. (Not a test on S_a:
+        # rho_a - m_a W(0) of an isolated particle is rounding noise, 1e-7 rho_a in float32.)
+        if nnb == 0:
             Sa = 0.0
         S[i] = Sa
         fac = dim / Sa if Sa != 0.0 else 0.0

@@ -6,6 +6,10 @@
 //               + sum_b m_b (Pi_ab v_ab / 2 + Theta_ab r_ab / r) . grad_a W_ab
 //
 // with grad_a W_ab = f(r) r_ab, f = dW/dr / r, r_ab = r_a - r_b, v_ab = v_a - v_b.
+// ADAPTIVE (h_mode = adaptive, psph/schemes/kd.py): per-particle H_a, HZ = (H, zeta),
+// pairs r < max(H_a, H_b) (the walk's radius H is the search radius), the force with
+// the grad-h gradients G_a(ab) = grad W_ab(H_a) + zeta_a grad W~_ab(H_a), AV and AC with
+// the mean gradient and Hbar = (H_a + H_b) / 2.
 // Thread t: sorted particle t (see common.cuh); results go to ParticleSet index order[t].
 // The velocity and thermodynamic records of b are read only for pairs inside H (the
 // order of the vr sum is the numba loop's, it is only formed later).
@@ -17,6 +21,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const Vec4* __restrict__ T, const int* __restrict__ scell,
                                   const int2* __restrict__ ranges, real H, real normf,
                                   real alpha, real beta, real eps, real alpha_tc,
+                                  const Vec2* __restrict__ HZ, real sigma,
                                   double* __restrict__ dv, double* __restrict__ de,
                                   double* __restrict__ vsig)
 {
@@ -40,9 +45,21 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     real work_p = R(0.0);   // sum_b m_b v_ab . grad W
     real heat = R(0.0);     // AV and AC heating
     real vmax = ta.z;
+#if ADAPTIVE
+    const Vec2 hza = active ? HZ[t] : Vec2{R(1.0), R(0.0)};
+    const real Ha = hza.x;
+    const real za = hza.y;
+#endif
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     for_each_neighbour<false>(active, t, pa, P, rr, H2,
         [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
+#if ADAPTIVE
+            const Vec2 hzb = HZ[j];
+            const real Hb = hzb.x;
+            const real hm = Ha > Hb ? Ha : Hb;
+            if (r2 >= hm * hm)
+                return;
+#endif
             const Vec4 vb = V[j];
             const Vec4 tb = T[j];
             real vr = dx0 * (va.x - vb.x);
@@ -51,6 +68,31 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
             if (DIM > 2)
                 vr += dx2 * (va.z - vb.z);
             const real r = psqrt(r2);
+#if ADAPTIVE
+            const real rhobar = R(0.5) * (ta.x + tb.x);
+            const real fha = kernel_f_h(r, Ha, sigma);
+            const real fhb = kernel_f_h(r, Hb, sigma);
+#if HIGH_ORDER
+            const real fba = kernel_f_h_base(r, Ha, sigma);
+            const real fbb = kernel_f_h_base(r, Hb, sigma);
+#else
+            const real fba = fha;
+            const real fbb = fhb;
+#endif
+            const real f = fha + za * fba;          // G_a(ab) / r_ab
+            const real fb_ = fhb + hzb.y * fbb;     // G_b(ab) / r_ab
+#if OWN_AV
+            const real fa = R(0.5) * (fba + fbb);
+#else
+            const real fa = R(0.5) * (fha + fhb);
+#endif
+            real pi_ab = R(0.0);
+#if USE_AV
+            pi_ab = viscosity_pi(vr, r2, R(0.5) * (Ha + Hb), eps, alpha, beta,
+                                 R(0.5) * (ta.z + tb.z), rhobar);
+#endif
+            const real coef = pb.w * (pa_rho2 * f + tb.w * fb_ + pi_ab * fa);
+#else
             const real f = kernel_f(r * inv_H) * normf;
             const real rhobar = R(0.5) * (ta.x + tb.x);
             real pi_ab = R(0.0);
@@ -63,6 +105,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
             const real fa = f;
 #endif
             const real coef = pb.w * ((pa_rho2 + tb.w) * f + pi_ab * fa);
+#endif
             acc0 -= coef * dx0;
             acc1 -= coef * dx1;
             acc2 -= coef * dx2;
