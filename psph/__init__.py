@@ -1,7 +1,7 @@
 """psph: smoothed particle hydrodynamics for compressible gas dynamics, with Wendland
 kernels of classical and high order and two discretisations (KD, DF).
 
-Python API (docs/API.md): ``psph.run(scene, outdir, **config)`` runs a scene (a name, a
+Python API (docs/API.md): ``psph.simulate(scene, outdir, **config)`` runs a scene (a name, a
 .py file or a :class:`psph.Scene` subclass) and returns its summary; ``psph.load(path)``
 reads a snapshot into numpy arrays (``frame=True``: a pandas DataFrame);
 ``psph.Simulation`` is the run object itself (psph.driver); ``psph.Scene`` and
@@ -10,7 +10,7 @@ reads a snapshot into numpy arrays (``frame=True``: a pandas DataFrame);
 __version__ = "0.1.0"
 
 _LAZY = {
-    "run": ("psph.api", "run"),
+    "simulate": ("psph.api", "simulate"),
     "load": ("psph.api", "load"),
     "make_config": ("psph.api", "make_config"),
     "load_scene_file": ("psph.api", "load_scene_file"),

@@ -2,7 +2,7 @@
 the command line makes before a run.
 
     import psph
-    summary = psph.run("sod", outdir="out/sod", t_end=0.1, kernel="C6O4")
+    summary = psph.simulate("sod", outdir="out/sod", t_end=0.1, kernel="C6O4")
     snap = psph.load("out/sod/snap_0001.h5")          # dict of numpy arrays + "attrs"
     df = psph.load("out/sod/snap_0001.h5", frame=True)  # a pandas DataFrame
 
@@ -353,7 +353,7 @@ def load(path, frame: bool = False):
 
 
 # -- a run -------------------------------------------------------------------------------
-def run(scene, outdir=None, *, overwrite: bool = False, config_file=None, restart=None,
+def simulate(scene, outdir=None, *, overwrite: bool = False, config_file=None, restart=None,
         backend: str = "cpu", comm=None, log=None, progress=None, **overrides) -> dict:
     """Run ``scene`` (a name, a .py file or a Scene subclass) with the config layers
     scene defaults < ``config_file`` < ``overrides`` (``t_end=0.1``, ``kernel="C6O4"``,

@@ -296,7 +296,7 @@ def _main(argv) -> int:
         except (ValueError, TypeError):
             name = "signal"
         code = EXIT_SIGINT if sig == signal.SIGINT else 0
-        log(f"stopped by {name} at t = {summary['t']:.6g} (step {sim.step_no}); continue with "
+        log(f"stopped by signal {name} at t = {summary['t']:.6g} (step {sim.step_no}); continue with "
             f"python -m psph.run --restart {outdir / 'snap_restart.h5'}")
     else:
         log(format_summary(summary))

@@ -1,5 +1,6 @@
-"""Restart: a run of N steps and a run stopped at N/2 and restarted give bit-identical
-particles; SIGTERM writes a restart snapshot and exits 0; bad restart files are refused."""
+"""Restart: a run of N steps and a run stopped at N/2 and restarted (into its own
+restart_1 folder) give bit-identical particles; SIGTERM writes a restart snapshot and
+exits 0; bad restart files are refused."""
 import json
 import signal
 import subprocess
@@ -28,9 +29,10 @@ def test_restart_is_bit_identical(tmp_path, capsys, integrator):
     assert main(["sod", *opts, "--set", "t_end=0.016", "-o", str(full)]) == 0
     assert main(["sod", *opts, "--set", "t_end=0.008", "-o", str(half)]) == 0
     assert main(["--restart", str(half / "snap_0001.h5"), "--set", "t_end=0.016"]) == 0
+    assert not (half / "snap_0002.h5").exists()  # the restart writes into its own folder
     a = by_id(read_snapshot(full / "snap_0001.h5"))
-    b = by_id(read_snapshot(half / "snap_0002.h5"))
-    assert read_snapshot(half / "snap_0002.h5")["attrs"]["step"] == 40
+    b = by_id(read_snapshot(half / "restart_1" / "snap_0002.h5"))
+    assert read_snapshot(half / "restart_1" / "snap_0002.h5")["attrs"]["step"] == 40
     for k in ("x", "v", "e", "rho", "p", "dv", "de", "id"):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
@@ -52,7 +54,9 @@ def test_restart_rejects_bad_files(tmp_path, capsys):
 
 def test_sigterm_writes_restart_snapshot_and_exits_0(tmp_path):
     out = tmp_path / "sig"
-    cmd = [sys.executable, "-m", "psph.run", "sod", *SOD, "--set", "t_end=50", "-o", str(out)]
+    # dt = 1e-6: a long run that sod's validity (t_end <= 0.285) allows
+    cmd = [sys.executable, "-m", "psph.run", "sod", *SOD, "--set", "t_end=0.28", "--set", "dt=1e-6",
+           "-o", str(out)]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not (out / "snap_0000.h5").exists() and time.time() < deadline:
@@ -61,7 +65,7 @@ def test_sigterm_writes_restart_snapshot_and_exits_0(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
-    assert "stopped by signal" in err
+    assert "stopped by signal SIGTERM" in err
     snap = read_snapshot(out / "snap_restart.h5")
     assert snap["attrs"]["reason"] == "signal" and snap["attrs"]["step"] > 0
     s = json.loads((out / "summary.json").read_text())
