@@ -16,7 +16,7 @@ theory says: O2 order 2, O4 order 4 while the error is above the lattice and
 nonlinearity floors (~1e-5 of the wave here), and at the same resolution the O4 kernel
 has the smaller error once kH < 1. Measured values are in the comments, not the bounds.
 
-Cost: about 15 s on one loaded core after the numba compile.
+Cost: about 25 s on one loaded core after the numba compile (40 s with it).
 """
 import numpy as np
 import pytest
@@ -72,3 +72,65 @@ def test_time_order_is_two(integrator):
     assert errs[-1] > 1e-9, errs
     for o in orders:
         assert abs(o - 2.0) < 0.2, (integrator, errs, orders)
+
+
+# -- space -------------------------------------------------------------------------
+SPACE = dict(h_over_dx=40, amplitude=1e-6, dt_courant=0.25)  # as tools/convergence.py
+_errs = {}
+
+
+def space_error(scheme, kernel, n, **over):
+    """err_rel_v of the wave after one period (cached: tests share runs)."""
+    key = (scheme, kernel, n, tuple(sorted(over.items())))
+    if key not in _errs:
+        _, s = simulate(scheme=scheme, kernel=kernel, n=n, **{**SPACE, **over})
+        assert s["failed"] is None
+        _errs[key] = s["metrics"]["err_rel_v"]
+    return _errs[key]
+
+
+@pytest.mark.parametrize("scheme", ["KD", "DF"])
+@pytest.mark.parametrize("base", ["C4", "C6"])
+def test_order4_kernel_beats_order2(scheme, base):
+    """n = 256, H = 40 dx (kH = 0.98 < 1): the O4 kernel's error is the smaller one.
+    Measured: KD C4 8.1e-2 / 9.2e-4, KD C6 6.2e-2 / 5.5e-4, DF C4 0.107 / 1.0e-3."""
+    assert space_error(scheme, f"{base}O4", 256) < space_error(scheme, f"{base}O2", 256)
+
+
+@pytest.mark.parametrize("scheme", ["KD", "DF"])
+@pytest.mark.parametrize("base", ["C4", "C6"])
+def test_space_orders(scheme, base):
+    """Orders between n = 128 and 256 (errors 1e-1..1e-3, far above the ~1e-5 floors):
+    O2 within 2 +- 0.3 (theory 2; the band allows the pre-asymptotic drift at kH ~ 1-2);
+    O4 above 3 and above the O2 order (theory 4). Measured: KD C4 1.98 / 3.94, KD C6
+    1.99 / 4.03, DF C4 1.89 / 3.98, DF C6 1.92."""
+    def order(kernel):
+        return np.log2(space_error(scheme, kernel, 128) / space_error(scheme, kernel, 256))
+    o2, o4 = order(f"{base}O2"), order(f"{base}O4")
+    assert abs(o2 - 2.0) < 0.3, (o2, o4)
+    assert o4 > 3.0 and o4 > o2, (o2, o4)
+
+
+def test_measured_error_is_not_the_nonlinearity():
+    """The linearised wave is exact to O(A): at A = 1e-5 instead of 1e-6 the error of a
+    run must change by far less than itself (nonlinear part ~4e-5 of the wave at
+    A = 1e-5, the KD C4O4 n = 256 error ~1e-3): within 10 %."""
+    e6 = space_error("KD", "C4O4", 256)
+    e5 = space_error("KD", "C4O4", 256, amplitude=1e-5)
+    assert abs(e5 / e6 - 1.0) < 0.1, (e5, e6)
+
+
+def test_3d_wave_order_two_and_planar():
+    """sound_wave3d, KD C4O2, H = 4 dx, half a period, n_side 12 and 16: order 2 +- 0.3
+    (theory 2; measured 2.03, and 2.04 from 16 to 24); the transverse velocity stays
+    at rounding (the lattice is mirror-symmetric in y and z, so the transverse sums
+    cancel pairwise): below 1e-6 of the wave's speed (measured ~1e-9)."""
+    errs = []
+    for n_side in (12, 16):
+        _, s = simulate("sound_wave3d", scheme="KD", kernel="C4O2", n_side=n_side,
+                        h_over_dx=4, amplitude=1e-6, dt_courant=0.25, n_periods=0.5)
+        m = s["metrics"]
+        assert s["failed"] is None and m["err_rel_vt"] < 1e-6, m["err_rel_vt"]
+        errs.append(m["err_rel_v"])
+    order = np.log(errs[0] / errs[1]) / np.log(16 / 12)
+    assert abs(order - 2.0) < 0.3, (errs, order)
