@@ -421,6 +421,32 @@ class Simulation:
             out["conservation"]["momentum_change_expected"] = expected(self.t).tolist()
         return out
 
+    def neighbour_stats(self) -> dict | None:
+        """Collective: min / mean / max over owned fluid particles of the particles
+        within H_a (self included) and of H_a, on the grid of the last evaluation; None
+        where the halos of that evaluation are gone."""
+        ps, b = self.ps, self.backend
+        g = getattr(b, "grid", None)
+        stale = int(g is None or len(g.order) != ps.n)
+        if self.comm.allreduce(stale, "max"):
+            return None
+        n = ps.n_owned
+        fl = ps.kind[:n] == FLUID
+        cnt = b.neighbour_counts(ps)[fl]
+        H = ps.H[:n][fl]
+        k = int(cnt.size)
+        out = {"t": self.t, "step": self.step_no,
+               "ngb_min": self.comm.allreduce(int(cnt.min()) if k else 1 << 60, "min"),
+               "ngb_max": self.comm.allreduce(int(cnt.max()) if k else 0, "max"),
+               "ngb_mean": self.comm.allreduce(float(cnt.sum()) if k else 0.0)
+               / max(self.comm.allreduce(k), 1),
+               "H_min": self.comm.allreduce(float(H.min()) if k else np.inf, "min"),
+               "H_max": self.comm.allreduce(float(H.max()) if k else 0.0, "max")}
+        if self.adaptive:
+            out["n_ngb"] = self.cfg.n_ngb
+        self.h_log.append(out)
+        return out
+
     def snapshot(self, name=None, reason="cadence"):
         """Write a snapshot (collective) with everything a restart needs; returns the
         path. Numbered snapshots count up; named ones (restart, failed) do not."""
@@ -429,6 +455,9 @@ class Simulation:
         if name is None:
             name = f"snap_{self.snap_no:04d}.h5"
             self.snap_no += 1
+        if reason in ("initial", "cadence", "final"):
+            with self.timers("diagnostics"):
+                self.neighbour_stats()
         with self.timers("output"):
             ps = self.ps if self.ps.xp is np else self.ps.host_copy()
             t0 = self.totals0
@@ -506,6 +535,7 @@ class Simulation:
             "metrics": self.metrics() if failure is None and not interrupted else None,
             "timers_s": {k: v for k, v in self.timers.total.items()},
             "balance_log": self.balance_log,
+            "neighbour_log": self.h_log,
             "output_log": self.output_log,
             "interrupted": interrupted,
             "config": dict(cfg),

@@ -138,10 +138,11 @@ def needs_gpu(test):
 CLOUDS = {1: (400, 0.05), 2: (1500, 0.1), 3: (3000, 0.18)}
 
 
-def random_set(dim, seed):
+def random_set(dim, seed, h_scale=1.0):
     """Uniform random positions in the periodic unit box, random v, m, e; 5% of the
-    particles FROZEN; halos from the domain (periodic images)."""
+    particles FROZEN; halos from the domain (periodic images), H = h_scale x CLOUDS'."""
     n, H = CLOUDS[dim]
+    H *= h_scale
     rng = np.random.default_rng(seed)
     ps = ParticleSet(dim, x=rng.uniform(0, 1, (n, dim)), v=rng.normal(0, 0.5, (n, dim)),
                      m=rng.uniform(0.5, 1.5, n) / n, e=rng.uniform(1.0, 3.0, n))
@@ -341,3 +342,85 @@ def test_mean_neighbours_matches_cpu():
     cpu.neighbours(ps0)
     dev.neighbours(ps0)
     assert dev.grid.mean_neighbours(ps0) == cpu.grid.mean_neighbours(ps0, H)
+
+
+# -- adaptive support radii (h_mode = adaptive) ----------------------------------------
+#: target neighbours of the random sets (H 1.6 x CLOUDS'): H_a about 0.2 / 0.4 / 0.6 of
+#: the set's H, so the halos (H wide) cover every H_a, sparse spots included; 3D
+#: above the C6 self term (n_ngb > 28.4)
+ADAPTIVE_NGB = {1: 12.0, 2: 20.0, 3: 60.0}
+
+
+def _run_both_adaptive(dim, kernel, scheme, seed, **opts):
+    """CPU and GPU on copies of one random set in adaptive mode: the closure (H, rho,
+    zeta compared on their own), then the rhs on identical inputs (the CPU's rho, p, c,
+    H, zeta, halos refreshed). The search radius is the set's H."""
+    ps0, dom, H = random_set(dim, seed, h_scale=1.6)
+    cfg = make_cfg(kernel=kernel, scheme=scheme, H=H, av=True, ac=True, alpha=1.0,
+                   alpha_tc=0.5, h_mode="adaptive", n_ngb=ADAPTIVE_NGB[dim], h_tol=1e-10,
+                   h_iter_max=50, h_grow=1.25)
+    ps0.H[:] = 0.5 * H
+    k = get_kernel(kernel, dim)
+    cpu = CPUBackend(k, cfg)
+    dev = gpu.GPUBackend(k, cfg, **opts)
+    pc, pg = copy.deepcopy(ps0), copy.deepcopy(ps0)
+    st = {}
+    for name, b, ps in (("cpu", cpu, pc), ("gpu", dev, pg)):
+        b.neighbours(ps, H)
+        st[name] = b.density(ps)
+        b.eos(ps)
+    assert (st["cpu"]["status"] == 0).all() and (st["gpu"]["status"] == 0).all()
+    n = pc.n_owned
+    err = {f: _rel(getattr(pg, f)[:n], getattr(pc, f)[:n]) for f in ("rho", "p", "c", "H", "zeta")}
+    fields = ("rho", "p", "c", "H", "zeta")
+    dom.update_halos(pc, fields)
+    for f in fields:
+        getattr(pg, f)[:] = getattr(pc, f)
+    dc, dg = cpu.rhs(pc), dev.rhs(pg)
+    for f in dc:
+        err[f] = _rel(dg[f], dc[f])
+    gdv, cdv, gde, cde = pg.dv[:n], pc.dv[:n], pg.de[:n], pc.de[:n]
+    err["dv_plain"], err["de_plain"] = _rel(gdv, cdv), _rel(gde, cde)
+    if scheme == "DF":  # as in _run_both: the sums before the division by S_a
+        err["dv"] = _rel(gdv * dg["S"][:, None], cdv * dc["S"][:, None])
+        err["de"] = _rel(gde * dg["S"], cde * dc["S"])
+    else:
+        err["dv"], err["de"] = err["dv_plain"], err["de_plain"]
+    return err
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_adaptive_matches_numba(dim, scheme):
+    """h_mode = adaptive, default GPU options, every kernel: H_a, rho, zeta and the rhs
+    agree with numba to rounding (the closure's H_a may differ by the rounding of its
+    sums, amplified at most by the Newton step's tolerance h_tol = 1e-10)."""
+    for i, kernel in enumerate(KERNELS):
+        err = _run_both_adaptive(dim, kernel, scheme, seed=500 + 10 * dim + i)
+        REPORT[f"adaptive {dim}D {scheme} {kernel}"] = err
+        bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
+        assert not bad, (kernel, bad)
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_adaptive_bitwise_with_cpu_order(dim, scheme):
+    """nsub = 1, no fused multiply-add: the adaptive closure and rhs are the numba
+    loops operation for operation, so bit-identical."""
+    for kernel in ("C2O2", "C4O4", "C6O6"):
+        err = _run_both_adaptive(dim, kernel, scheme, seed=70 + dim, nsub=1, fmad=False)
+        REPORT[f"adaptive bitwise {dim}D {scheme} {kernel}"] = err
+        assert max(err.values()) == 0.0, (kernel, err)
+
+
+def test_adaptive_sources_compile():
+    """The adaptive variants compile with NVRTC (no device needed)."""
+    _need_nvrtc()
+    for dim in (1, 2, 3):
+        for scheme in SCHEMES:
+            for kernel in ("C2O2", "C6O4"):
+                gpu.compile_sources(dim, kernel, scheme, True, True, "float64", adaptive=True)
+                gpu.compile_sources(dim, kernel, scheme, True, True, "float32", adaptive=True,
+                                    av_kernel="base")

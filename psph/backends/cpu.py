@@ -101,6 +101,23 @@ def _count_neighbours_each(n_owned, x, xs, lo, hi, H, out):
         out[i] = cnt - 1
 
 
+@njit(parallel=True, cache=True)
+def _count_within(n_owned, x, xs, lo, hi, Ha, out):
+    """Particles within Ha[i] of owned particle i, self included."""
+    for i in prange(n_owned):
+        H2 = Ha[i] * Ha[i]
+        cnt = 0
+        for k in range(lo.shape[1]):
+            for j in range(lo[i, k], hi[i, k]):
+                r2 = 0.0
+                for a in range(x.shape[1]):
+                    d = x[i, a] - xs[j, a]
+                    r2 += d * d
+                if r2 < H2:
+                    cnt += 1
+        out[i] = cnt
+
+
 def _count_neighbours(n_owned, x, xs, lo, hi, H):
     out = np.zeros(n_owned, np.int64)
     _count_neighbours_each(n_owned, x, xs, lo, hi, H, out)
@@ -180,6 +197,14 @@ class CPUBackend:
         ranges."""
         self.grid = build_grid(ps.x, ps.n_owned, self.H if h_search is None else h_search)
         self.h_search = h_search
+
+    def neighbour_counts(self, ps):
+        """Particles within H_a of each owned particle, self included (the number the
+        adaptive closure aims at, n_ngb), on the current grid."""
+        g = self.grid
+        out = np.zeros(ps.n_owned, np.int64)
+        _count_within(ps.n_owned, ps.x, g.sorted(ps.x), g.lo, g.hi, ps.H, out)
+        return out
 
     def density(self, ps) -> dict | None:
         """Stage 'density': rho of owned fluid particles (frozen ones keep theirs); in

@@ -530,5 +530,13 @@ class GPUBackend:
         nb = cp.zeros(g.n_owned, cp.int32)
         cand = cp.zeros(g.n_owned, cp.int32)
         self._launch("density", "count_neighbours", g.n, np.int64(g.n), np.int64(g.n_owned),
-                     g.order, P, g.scell, g.ranges, self._r(self.H), nb, cand)
+                     g.order, P, g.scell, g.ranges, self._r(self.H),
+                     self._dev(ps.H, cp.float64), nb, cand)
         return nb, cand
+
+    def neighbour_counts(self, ps):
+        """Particles within H_a of each owned particle, self included (as the CPU
+        backend's), as an array like ps's."""
+        nb, _ = self._counts(ps)
+        out = nb.astype(self.cp.int64) + 1
+        return out.get() if self._on_host(ps) else out

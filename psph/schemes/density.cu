@@ -46,17 +46,24 @@ extern "C" __global__ void count_neighbours(i64 n, i64 n_owned, const i64* __res
                                             const Vec4* __restrict__ P,
                                             const int* __restrict__ scell,
                                             const int2* __restrict__ ranges, real H,
+                                            const double* __restrict__ Hp,
                                             int* __restrict__ nb, int* __restrict__ cand)
 {
-    // Diagnostic: neighbours (r < H, self excluded) and candidates (entries of the key
-    // ranges, self included) of each owned particle, in ParticleSet order.
+    // Diagnostic: neighbours (r < H, or r < H_a = Hp[i] when ADAPTIVE; self excluded)
+    // and candidates (entries of the key ranges, self included) of each owned
+    // particle, in ParticleSet order.
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     if (t >= n)
         return;
     const i64 i = order[t];
     if (i >= n_owned)
         return;
+#if ADAPTIVE
+    const real Ha = (real)Hp[i];
+    const real H2 = Ha * Ha;
+#else
     const real H2 = H * H;
+#endif
     const Vec4 a = P[t];
     const int2* rr = ranges + (i64)scell[t] * NROWS;
     int cnt = 0, all = 0;
