@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Set up psph in ./.venv on a Debian machine with Python >= 3.11.
-#   bash scripts/setup.sh            the package and its runtime dependencies (CPU)
+#   bash scripts/setup.sh            the package, its runtime dependencies (CPU) and
+#                                    matplotlib (extra 'plot', for tools/plot_*.py)
 #   PSPH_EXTRAS=test,mpi bash scripts/setup.sh   plus test tools and MPI (Open MPI)
+#   PSPH_NO_PLOT=1 bash scripts/setup.sh         without matplotlib
 # Idempotent: a second run only checks.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,6 +22,9 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null
 
 extras=${PSPH_EXTRAS:-}
+if [ -z "${PSPH_NO_PLOT:-}" ]; then
+    extras="plot${extras:+,$extras}"
+fi
 if [[ ",$extras," == *",mpi,"* ]]; then
     # MPI from Debian; the PyPI mpi4py wheel loads Debian's libmpi.so.40 (Open MPI).
     command -v mpiexec >/dev/null || apt_install openmpi-bin libopenmpi-dev
@@ -27,4 +32,5 @@ fi
 spec="."
 [ -n "$extras" ] && spec=".[$extras]"
 .venv/bin/python -m pip install -q -e "$spec"
-echo "setup: psph installed in .venv ($(.venv/bin/python --version))"
+echo "setup: psph installed in .venv ($(.venv/bin/python --version); extras: ${extras:-none});" \
+     "run it as .venv/bin/python -m psph.run or .venv/bin/psph"
