@@ -7,7 +7,10 @@ and the kernel / scheme / DF variant they select is a known-good one for that sc
     has the row of this kernel, scheme and variant passed and within the suite's
     accuracy bounds (tools/stability_suite.py CASES[...].bounds);
   * in docs/sweep.csv no run of that scene with this kernel and scheme failed;
-  * at least one of the two sources has a row for it (no evidence is no pass).
+  * at least one of the two sources has a row for it (no evidence is no pass);
+  * h_mode is fixed (where the config declares it): both CSVs hold fixed-H runs only
+    (they were made before h_mode existed and have no h_mode column for the stability
+    rows; the sweep's h_mode column is its own H scaling, ratio or fixed).
 """
 import csv
 import importlib.util
@@ -63,6 +66,7 @@ def test_job_runs_a_known_good_configuration(path):
     scene, sets = job_command(path)
     cls = get_scene(scene)
     cfg = resolve(cls, {}, parse_set(sets))  # raises ConfigError on a bad key or value
+    assert cfg.get("h_mode", "fixed") == "fixed", (path.name, "results exist for fixed H only")
     s = _suite()
     variant = "default"
     for name, (values, schemes) in s.VARIANTS.items():
