@@ -138,6 +138,21 @@ class RunLog:
             self.file = None
 
 
+def _on_rank0(comm, fn, *args):
+    """Call ``fn`` on rank 0 only; a ConfigError or SnapshotError it raises is raised on
+    every rank (so no rank waits in a collective for one that has given up)."""
+    from .io.snapshot import SnapshotError
+    problem = None
+    if comm.rank == 0:
+        try:
+            fn(*args)
+        except (ConfigError, SnapshotError) as exc:
+            problem = (type(exc).__name__, str(exc))
+    problem = comm.bcast(problem)
+    if problem is not None:
+        raise (SnapshotError if problem[0] == "SnapshotError" else ConfigError)(problem[1])
+
+
 def _scene_from_args(args):
     """The Scene class named by SCENE / --scene-file (a name, or a .py file)."""
     if args.scene_file:
@@ -214,8 +229,7 @@ def _main(argv) -> int:
                 f, _, _ = open_snapshot(args.restart, deep=True)
                 with f:
                     attrs = decode_attrs(f)
-                if comm.rank == 0:
-                    verify_snapshot(args.restart)
+                _on_rank0(comm, verify_snapshot, args.restart)  # checksums of every chunk
             except SnapshotError as exc:
                 return err(f"cannot restart: {exc}")
             if args.scene_file or args.scene:
@@ -240,9 +254,7 @@ def _main(argv) -> int:
         warnings = check_run(scene_cls, cfg, t_start=t_start, built_cfg=built,
                              n_ranks=comm.size, outdir=outdir,
                              ranks_per_node=int(local) if local and local.isdigit() else None)
-        if comm.rank == 0:
-            prepare_outdir(outdir, args.overwrite, protect)
-        comm.barrier()
+        _on_rank0(comm, prepare_outdir, outdir, args.overwrite, protect)
     except ConfigError as exc:
         return err(str(exc))
     for w in warnings:
