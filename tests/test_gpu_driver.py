@@ -1,0 +1,178 @@
+"""Whole-driver runs on the GPU backend against the numba backend (skipped cleanly
+without a CUDA device: psph.backends.gpu_available()).
+
+tests/test_gpu.py compares single evaluations (density, EOS, right-hand sides); here the
+whole time loop runs on the device (neighbour grid, integrator, halos, snapshots):
+  * sod (default setup, KD and DF C4O4, 2000 steps) on --backend gpu vs cpu: the L1
+    errors agree to 1e-12 relative (README: 1e-15 measured on an H100) and the particles,
+    matched by id, to 1e-9 of each field's largest value (float64 rounding differences of
+    the device's fused multiply-adds and sum order, 1e-16 per operation, grown over 2000
+    steps through the shock's viscosity; a bug gives differences of order 1);
+  * a small sphere (3D, open boundaries, the vacuum edge), fixed and adaptive H: the
+    same tolerances;
+  * restart on the GPU: a run stopped half-way and restarted gives bit-identical
+    particles (the snapshot holds the integrator's state; the same kernels run);
+  * 2 MPI ranks sharing one GPU (marker mpi: ``mpiexec -n 2 python -m pytest --with-mpi
+    -m mpi tests/test_gpu_driver.py``): equal to one GPU rank by id to 1e-12;
+  * float32 (gpu_dtype = float32), KD: the Sod L1 errors within 1 % of float64 and the
+    contact overshoot within 0.01 (float32 rounds at 6e-8; a 1 % change of an L1 error
+    is below the tables' 3 digits, and a float32 bug, e.g. positions cast to float32
+    (1e-7 of the box, 1e-4 of a particle spacing), changes them by far more).
+Every measured difference goes to $PSPH_GPU_REPORT_DRIVER (JSON) when it is set
+(tools/gpu_check.sh prints them).
+"""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from psph.backends import gpu_available
+
+pytestmark = [pytest.mark.gpu,
+              pytest.mark.skipif(not gpu_available(), reason="needs CuPy and a CUDA device")]
+
+REPORT = {}
+F64_METRIC_TOL = 1e-12
+F64_PARTICLE_TOL = 1e-9
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _report():
+    yield
+    path = os.environ.get("PSPH_GPU_REPORT_DRIVER")
+    if path and REPORT:
+        old = {}
+        if os.path.exists(path):
+            with open(path) as fh:
+                old = json.load(fh)
+        with open(path, "w") as fh:
+            json.dump({**old, **REPORT}, fh, indent=1, sort_keys=True)
+
+
+def simulate(scene, backend, comm=None, **sets):
+    from psph.config import resolve
+    from psph.driver import Simulation
+    from psph.scenes import get_scene
+    cls = get_scene(scene)
+    cfg = resolve(cls, {}, {"progress": "false", **{k: str(v) for k, v in sets.items()}})
+    sim = Simulation(cls(cfg), cfg, comm=comm, backend=backend)
+    summary = sim.run()
+    ps = sim.ps.host_copy()
+    n = ps.n_owned
+    fields = {k: np.array(getattr(ps, k)[:n]) for k in ("id", "x", "v", "rho", "e", "p")}
+    return summary, fields
+
+
+def by_id(fields):
+    o = np.argsort(fields["id"])
+    return {k: v[o] for k, v in fields.items()}
+
+
+def particle_diff(a, b):
+    """max |a - b| / max |b| per field, particles matched by id."""
+    a, b = by_id(a), by_id(b)
+    np.testing.assert_array_equal(a["id"], b["id"])
+    out = {}
+    for k in ("x", "v", "rho", "e", "p"):
+        scale = np.abs(b[k]).max()
+        out[k] = float(np.abs(a[k] - b[k]).max() / scale) if scale > 0 else float(np.abs(a[k]).max())
+    return out
+
+
+def metric_diff(ma, mb, keys):
+    return {k: abs(ma[k] - mb[k]) / abs(mb[k]) for k in keys
+            if isinstance(mb.get(k), (int, float)) and mb[k] != 0}
+
+
+SOD_KEYS = ("L1_rho", "L1_v", "L1_p", "L1_e", "contact_p_overshoot")
+
+
+@pytest.mark.parametrize("scheme", ["KD", "DF"])
+def test_sod_gpu_equals_cpu(scheme):
+    sg, fg = simulate("sod", "gpu", scheme=scheme)
+    sc, fc = simulate("sod", "cpu", scheme=scheme)
+    assert sg["backend"] == "gpu" and sc["backend"] == "cpu"
+    assert sg["failed"] is None and sg["steps"] == sc["steps"]
+    md = metric_diff(sg["metrics"], sc["metrics"], SOD_KEYS)
+    pd = particle_diff(fg, fc)
+    REPORT[f"driver sod {scheme} float64"] = {"metrics": md, "particles": pd}
+    assert max(md.values()) < F64_METRIC_TOL, md
+    assert max(pd.values()) < F64_PARTICLE_TOL, pd
+
+
+SPHERE = dict(n_particles=4000, t_end=0.2, kernel="C4O2", scheme="KD")
+SPHERE_KEYS = ("R_sph_rel_err", "L1_vr_rel", "L1_rho_rel_xi08")
+
+
+def _h_modes():
+    from psph.config import declared
+    from psph.scenes import get_scene
+    p = declared(get_scene("sphere")).get("h_mode")
+    return list(p.choices) if p is not None and p.choices else ["fixed"]
+
+
+@pytest.mark.parametrize("h_mode", _h_modes())
+def test_small_sphere_gpu_equals_cpu(h_mode):
+    extra = {} if _h_modes() == ["fixed"] else {"h_mode": h_mode}
+    sg, fg = simulate("sphere", "gpu", **SPHERE, **extra)
+    sc, fc = simulate("sphere", "cpu", **SPHERE, **extra)
+    assert sg["failed"] is None and sg["steps"] == sc["steps"]
+    md = metric_diff(sg["metrics"], sc["metrics"], SPHERE_KEYS)
+    pd = particle_diff(fg, fc)
+    REPORT[f"driver sphere {h_mode} float64"] = {"metrics": md, "particles": pd}
+    assert max(md.values()) < F64_METRIC_TOL, md
+    assert max(pd.values()) < F64_PARTICLE_TOL, pd
+
+
+RESTART_SOD = ["--set", "progress=false", "--set", "scheme=KD", "--set", "n_sph=500",
+               "--set", "H=0.06", "--set", "dt=4e-4", "--backend", "gpu"]
+
+
+@pytest.mark.parametrize("integrator", ["leapfrog", "rk2"])
+def test_restart_on_gpu_is_bit_identical(tmp_path, integrator):
+    from psph.io.snapshot import read_snapshot
+    from psph.run import main
+    full, half = tmp_path / "full", tmp_path / "half"
+    opts = RESTART_SOD + ["--set", f"integrator={integrator}"]
+    assert main(["sod", *opts, "--set", "t_end=0.016", "-o", str(full)]) == 0
+    assert main(["sod", *opts, "--set", "t_end=0.008", "-o", str(half)]) == 0
+    assert main(["--restart", str(half / "snap_0001.h5"), "--set", "t_end=0.016",
+                 "--backend", "gpu"]) == 0
+    a = read_snapshot(full / "snap_0001.h5")
+    b = read_snapshot(half / "restart_1" / "snap_0002.h5")
+    assert b["attrs"]["step"] == 40
+    oa, ob = np.argsort(a["id"]), np.argsort(b["id"])
+    worst = 0.0
+    for k in ("x", "v", "e", "rho", "p", "dv", "de", "id"):
+        worst = max(worst, float(np.abs(a[k][oa].astype(float) - b[k][ob].astype(float)).max()))
+        np.testing.assert_array_equal(a[k][oa], b[k][ob], err_msg=k)
+    REPORT[f"driver restart {integrator}"] = {"max_abs_diff": worst}
+
+
+@pytest.mark.mpi(min_size=2)
+def test_two_ranks_share_one_gpu():
+    """Each rank takes device node_local_rank % device count: with one GPU both ranks
+    share it; halos go through host memory. Equal to one GPU rank by id to 1e-12."""
+    from psph.parallel.comm import MPIComm, SerialComm
+    comm = MPIComm()
+    sets = dict(t_end=0.02, scheme="DF", rebalance_every=7, rebalance_threshold=1.0)
+    _, par = simulate("sod", "gpu", comm=comm, **sets)
+    parts = comm.allgather(par)
+    merged = {k: np.concatenate([p[k] for p in parts]) for k in par}
+    _, ser = simulate("sod", "gpu", comm=SerialComm(), **sets)
+    pd = particle_diff(merged, ser)
+    if comm.rank == 0:
+        REPORT[f"driver sod 2 ranks on one GPU (size {comm.size})"] = {"particles": pd}
+    assert max(pd.values()) < 1e-12, pd
+
+
+def test_float32_within_tolerance():
+    s32, _ = simulate("sod", "gpu", scheme="KD", gpu_dtype="float32")
+    s64, _ = simulate("sod", "cpu", scheme="KD")
+    assert s32["failed"] is None
+    m32, m64 = s32["metrics"], s64["metrics"]
+    md = metric_diff(m32, m64, ("L1_rho", "L1_v", "L1_p", "L1_e"))
+    REPORT["driver sod KD float32"] = {"metrics": md}
+    assert max(md.values()) < 0.01, md
+    assert abs(m32["contact_p_overshoot"] - m64["contact_p_overshoot"]) < 0.01
