@@ -17,7 +17,8 @@ PY=${PY:-python3}
 nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm --format=csv,noheader
 run() { echo "+ $*"; /usr/bin/time -f "  (%e s wall)" "$@" 2>&1 | grep -v "^psph: snapshot" | tail -3; }
 if [ "${1:-}" = tests ]; then
-    $PY -m pytest -q -p no:cacheprovider tests/test_gpu.py 2>&1 | tail -5
+    $PY -m pytest -q -p no:cacheprovider tests/test_gpu.py > $OUT/pytest_gpu.txt 2>&1
+    tail -3 $OUT/pytest_gpu.txt
     P="--set progress=false"
     for s in KD DF; do
         run $PY -m psph.run sod --backend cpu $P --set scheme=$s -o $W/sod_cpu_$s --overwrite
@@ -54,3 +55,14 @@ for f in sorted(w.glob("*/summary.json")):
           f"{s['wall_s']:.1f} | {ups:.3g} | {g('R_sph_rel_err')} | {g('L1_rho_rel_xi08')} | "
           f"{g('L1_rho')} | {ng} |" + (f" FAILED {s['failed'][:80]}" if s.get('failed') else ""))
 PY
+$PY - "$W" <<'PY'
+import json, sys
+from pathlib import Path
+for f in sorted(Path(sys.argv[1]).glob("sph_*/summary.json")):
+    s = json.loads(f.read_text()); n = max(s["steps"], 1)
+    print(f.parent.name, "ms/step:", ", ".join(f"{k} {1e3 * v / n:.1f}" for k, v in s["timers_s"].items()
+                                               if k not in ("setup", "output")))
+    for e in s.get("neighbour_log") or []:
+        print(f"   t {e['t']:.3f} ngb {e['ngb_min']}..{e['ngb_mean']:.1f}..{e['ngb_max']}  H {e['H_min']:.4g}..{e['H_max']:.4g}")
+PY
+[ -f $OUT/pytest_gpu.txt ] && { echo "pytest tests/test_gpu.py:"; grep -E "passed|failed|Error" $OUT/pytest_gpu.txt | tail -12; }

@@ -124,10 +124,12 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         if (go)
             it_count = it + 1;
         const real inv_h = R(1.0) / h;
-        sw = R(0.0);    // sum m w~(q)
-        tq = R(0.0);    // -sum m q^2 g~(q)
-        swh = R(0.0);   // sum m w(q), run's kernel
-        th = R(0.0);    // sum m (d w(q) + q^2 g(q)), run's kernel
+        if (go) {  // a lane that is done keeps the sums of its accepted h
+            sw = R(0.0);    // sum m w~(q)
+            tq = R(0.0);    // -sum m q^2 g~(q)
+            swh = R(0.0);   // sum m w(q), run's kernel
+            th = R(0.0);    // sum m (d w(q) + q^2 g(q)), run's kernel
+        }
         for_each_neighbour<true>(go, t, a, P, rr, h * h,
             [&](int, const Vec4& b, real, real, real, real r2) {
                 const real q = psqrt(r2) * inv_h;
