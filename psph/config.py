@@ -99,7 +99,7 @@ RUN_PARAMS = (
     positive("h_tol", 1e-5, "h_mode = adaptive: relative tolerance of the H_a iteration"),
     Param("h_iter_max", 30, "h_mode = adaptive: iteration cap of the H_a closure "
           "(Newton with bisection)", int, minimum=1),
-    Param("h_grow", 1.25, "h_mode = adaptive: search radius (grid cells, halo width) = h_grow "
+    Param("h_grow", 1.1, "h_mode = adaptive: search radius (grid cells, halo width) = h_grow "
           "x the largest H_a of the last step, widened when a closure needs more",
           float, minimum=1.0, strict_min=True),
     nonneg("t_end", 0.2, "end time"),

@@ -59,15 +59,24 @@ class SimulationFailure(RuntimeError):
 
 
 class Timers:
-    def __init__(self):
+    """Wall seconds per stage name. With ``sync`` (the GPU backend's device
+    synchronisation) each stage waits for its device work, so a stage's time is its
+    own and not that of the next host synchronisation."""
+
+    def __init__(self, sync=None):
         self.total = {}
+        self.sync = sync
 
     @contextmanager
     def __call__(self, name):
+        if self.sync:
+            self.sync()
         t0 = time.perf_counter()
         try:
             yield
         finally:
+            if self.sync:
+                self.sync()
             self.total[name] = self.total.get(name, 0.0) + time.perf_counter() - t0
 
 
@@ -94,6 +103,8 @@ class Simulation:
         if backend in ("gpu", "auto"):
             self._pick_device()
         self.backend = make_backend(backend, self.kernel, cfg)
+        if getattr(self.backend, "xp", np) is not np:
+            self.timers.sync = self.backend.xp.cuda.Device().synchronize
         lo, hi, periodic = scene.box()
         self.domain = Domain(self.comm, scene.dim, lo, hi, periodic, cfg.H)
         self.t = 0.0
@@ -334,10 +345,11 @@ class Simulation:
 
     # -- integrators --------------------------------------------------------------------
     def step(self, dt):
-        if self.cfg.integrator == "leapfrog":
-            self._leapfrog(dt)
-        else:
-            self._rk2(dt)
+        with self.timers("step"):
+            if self.cfg.integrator == "leapfrog":
+                self._leapfrog(dt)
+            else:
+                self._rk2(dt)
         self.t += dt
         self.step_no += 1
         self._check_kept()

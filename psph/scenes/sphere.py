@@ -83,7 +83,7 @@ class Sphere(Scene):
     dim = 3
     summary = "gas ball expanding into vacuum, 3D, exact homologous solution"
     defaults = {"H": 0.0, "t_end": 1.0, "dt": 0.02, "dt_mode": "courant", "cfl": 0.3,
-                "h_mode": "adaptive"}
+                "h_mode": "adaptive", "n_ngb": 250.0}
     params = (
         Param("n_particles", 100_000, "target particle count in the ball (sets the fcc "
               "lattice spacing dx = (4/3 pi R0^3 / n_particles)^(1/3))", int, minimum=1,
