@@ -68,8 +68,8 @@ def smeared_l1(scene, t, width, lo=0.0, hi=1.0, mask=None):
     """L1 over (lo, hi) of the exact rho minus the exact rho convolved with the positive
     Wendland C2 kernel (1 - |q|)^3 (1 + 3|q|) of support ``width`` (fine grid); with
     ``mask`` (a function of the exact rho) only where mask is true."""
-    g = np.linspace(lo - 2 * width, hi + 2 * width, 400001)
-    dx = g[1] - g[0]
+    dx = width / 400.0  # the jumps' smeared L1 to 1e-3 relative
+    g = np.arange(lo - 2 * width, hi + 2 * width + dx, dx)
     r = scene.reference(g, t)["rho"]
     q = np.arange(-int(width / dx), int(width / dx) + 1) * dx / width
     w = (1 - np.abs(q)) ** 3 * (1 + 3 * np.abs(q))
