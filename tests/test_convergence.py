@@ -42,6 +42,30 @@ def final_state(sim):
     return ps.x[:n][o], ps.v[:n][o], ps.e[:n][o]
 
 
+# -- the scene ------------------------------------------------------------------------
+def test_wave_particles_invert_the_cumulative_mass():
+    """1D: M(x_i) = x_i + A/k (1 - cos k x_i) = (i + 1/2) L / n to rounding; 3D: the
+    lattice planes carry the 1D positions; v, e at t = 0 are the exact wave's."""
+    from psph.scenes.wave import wave_positions
+    n, L, A = 50, 2.0, 0.1
+    x = wave_positions(n, L, A)
+    k = 2 * np.pi / L
+    np.testing.assert_allclose(x + A / k * (1 - np.cos(k * x)), (np.arange(n) + 0.5) * L / n,
+                               rtol=0, atol=1e-14)
+    for scene, res in (("sound_wave", {"n": 64}), ("sound_wave3d", {"n_side": 8, "h_over_dx": 2})):
+        cls = get_scene(scene)
+        cfg = resolve(cls, {}, {"amplitude": "0.01", **{a: str(b) for a, b in res.items()}})
+        sc = cls(cfg)
+        ps = sc.initial_particles()
+        ref = sc.reference(ps.x, 0.0)
+        np.testing.assert_allclose(ps.v[:, 0], ref["v"], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(ps.e, ref["e"], rtol=1e-15)
+        assert np.allclose(ps.m, cfg.rho0 * cfg.L ** cls.dim / len(ps.m))
+        assert (ps.x >= 0).all() and (ps.x < cfg.L).all()
+        # t_end one period, dt = 0.1 dx / c0, AV and AC off by default
+        assert cfg.t_end == pytest.approx(cfg.L / cfg.c0) and not cfg.av and not cfg.ac
+
+
 # -- time --------------------------------------------------------------------------
 T_END = 0.25          # a quarter period of the wave (L = c0 = 1)
 STEPS = (16, 32, 64, 128)
