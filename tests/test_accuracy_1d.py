@@ -1,8 +1,10 @@
-"""Accuracy of the 1D scenes pinned as numbers (default Sod setup, t = 0.2, 0 < x < 1).
+"""Accuracy of the 1D scenes pinned as numbers (Sod, t = 0.2, 0 < x < 1).
 
-Tolerances are the foundation issue's acceptance bounds; the measured values (CPU,
-`python tools/sod_table.py`) are KD C4O2 5.9e-3, KD C4O4 4.2e-3, DF C4O4 5.1e-3 and a
-DF C4O4 contact overshoot of 1.012 (KD C4O4: about 1.10)."""
+The method's setup (h_mode = fixed, H = 0.02): tolerances are the foundation issue's
+acceptance bounds; the measured values (CPU, `python tools/sod_table.py`) are KD C4O2
+5.9e-3, KD C4O4 4.2e-3, DF C4O4 5.1e-3 and a DF C4O4 contact overshoot of 1.012 (KD
+C4O4: about 1.10). The default setup (h_mode = adaptive, n_ngb = 10): the adaptive
+issue's bound 2.5e-3 for KD and DF C4O4 (measured 2.22e-3 and 2.29e-3)."""
 import pytest
 
 from psph.config import resolve
@@ -22,7 +24,7 @@ def run(scene, **sets):
     ("DF", "C4O4", 6e-3),
 ])
 def test_sod_l1_rho(scheme, kernel, l1_max):
-    s = run("sod", scheme=scheme, kernel=kernel)
+    s = run("sod", scheme=scheme, kernel=kernel, h_mode="fixed")
     m = s["metrics"]
     assert s["failed"] is None and abs(s["t"] - 0.2) < 1e-12
     assert m["L1_rho"] <= l1_max, m["L1_rho"]
@@ -41,6 +43,31 @@ def test_sod_l1_rho(scheme, kernel, l1_max):
 
 def test_sod_converges_with_resolution():
     """Halving H and the spacing together reduces L1(rho) (KD C4O4)."""
-    coarse = run("sod", scheme="KD", kernel="C4O4", n_sph=1000, H=0.04, dt=2e-4)
+    coarse = run("sod", scheme="KD", kernel="C4O4", n_sph=1000, H=0.04, dt=2e-4, h_mode="fixed")
+    fine = run("sod", scheme="KD", kernel="C4O4", h_mode="fixed")
+    assert fine["metrics"]["L1_rho"] < 0.75 * coarse["metrics"]["L1_rho"]
+
+
+@pytest.mark.parametrize("scheme", ["KD", "DF"])
+def test_sod_adaptive_default(scheme):
+    """The default (adaptive) Sod with C4O4: L1(rho) <= 2.5e-3, the other fields of the
+    same quality, conservation as in fixed mode (KD: exact up to the boundary push)."""
+    s = run("sod", scheme=scheme, kernel="C4O4")
+    assert s["config"]["h_mode"] == "adaptive"
+    m = s["metrics"]
+    assert s["failed"] is None and abs(s["t"] - 0.2) < 1e-12
+    assert m["L1_rho"] <= 2.5e-3, m["L1_rho"]
+    assert m["L1_p"] <= 5e-3 and m["L1_v"] <= 1e-2
+    if scheme == "DF":
+        assert m["contact_p_overshoot"] <= 1.03
+    else:
+        c = m["conservation"]
+        assert abs(c["energy_rel_drift"]) < 1e-3
+        assert c["momentum_change"][0] == pytest.approx(c["momentum_change_expected"][0], rel=0.02)
+
+
+def test_sod_adaptive_converges_with_resolution():
+    """Only n_sph changes (H follows the spacing): doubling it reduces L1(rho)."""
+    coarse = run("sod", scheme="KD", kernel="C4O4", n_sph=1000, dt=2e-4)
     fine = run("sod", scheme="KD", kernel="C4O4")
     assert fine["metrics"]["L1_rho"] < 0.75 * coarse["metrics"]["L1_rho"]

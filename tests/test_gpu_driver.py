@@ -33,7 +33,10 @@ pytestmark = [pytest.mark.gpu,
               pytest.mark.skipif(not gpu_available(), reason="needs CuPy and a CUDA device")]
 
 REPORT = {}
-F64_METRIC_TOL = 1e-12
+# whole runs: rounding differences (fused multiply-adds, another summation order) grow
+# over the 2000 sod steps through the shock; measured on an H100 up to 1.4e-12 (adaptive
+# KD sod L1_rho), so 1e-11 is rounding, far below any physics difference (>= 1e-6)
+F64_METRIC_TOL = 1e-11
 F64_PARTICLE_TOL = 1e-9
 
 

@@ -94,7 +94,7 @@ def run_scene(name, comm, sets):
     sim = Simulation(cls(cfg), cfg, comm=comm)
     summary = sim.run()
     n = sim.ps.n_owned
-    fields = {k: getattr(sim.ps, k)[:n].copy() for k in ("id", "x", "v", "rho", "e", "p")}
+    fields = {k: getattr(sim.ps, k)[:n].copy() for k in ("id", "x", "v", "rho", "e", "p", "H")}
     return sim, summary, fields
 
 
@@ -111,18 +111,21 @@ def assert_same_particles(comm, par, ser):
     par = gather_by_id(comm, par)
     ser = {k: v[np.argsort(ser["id"])] for k, v in ser.items()}
     np.testing.assert_array_equal(par["id"], ser["id"])
-    for k in ("x", "v", "rho", "e", "p"):
+    for k in ("x", "v", "rho", "e", "p", "H"):
         scale = np.abs(ser[k]).max()
         np.testing.assert_allclose(par[k], ser[k], rtol=0, atol=1e-12 * scale, err_msg=k)
 
 
+@pytest.mark.parametrize("h_mode", ["fixed", "adaptive"])
+@pytest.mark.parametrize("integrator", ["leapfrog", "rk2"])
 @pytest.mark.parametrize("scheme", ["KD", "DF"])
-def test_ranks_equal_serial_sod(comm, scheme):
+def test_ranks_equal_serial_sod(comm, scheme, integrator, h_mode):
     """Any rank count gives the particles of one rank, matched by id, to 1e-12, with
-    rebalancing forced every 7 steps (the cuts move and particles migrate)."""
+    rebalancing forced every 7 steps (the cuts move and particles migrate); rk2 too
+    (its predictor is evaluated after a migration), both h_modes."""
     from psph.parallel.comm import SerialComm
     sets = {"t_end": "0.01", "scheme": scheme, "rebalance_every": "7",
-            "rebalance_threshold": "1.0"}
+            "rebalance_threshold": "1.0", "integrator": integrator, "h_mode": h_mode}
     sim, summary, par = run_scene("sod", comm, sets)
     _, _, ser = run_scene("sod", SerialComm(), sets)
     assert_same_particles(comm, par, ser)
@@ -131,12 +134,13 @@ def test_ranks_equal_serial_sod(comm, scheme):
 
 
 
-def test_ranks_equal_serial_sphere(comm):
+@pytest.mark.parametrize("h_mode", ["fixed", "adaptive"])
+def test_ranks_equal_serial_sphere(comm, h_mode):
     """The 3D gas sphere (open boundaries, a ball expanding into vacuum) on any rank
     count equals one rank, matched by id, to 1e-12, with cuts forced to move."""
     from psph.parallel.comm import SerialComm
     sets = {"n_particles": "3000", "t_end": "0.05", "rebalance_every": "2",
-            "rebalance_threshold": "1.0", "kernel": "C4O2", "scheme": "KD"}
+            "rebalance_threshold": "1.0", "kernel": "C4O2", "scheme": "KD", "h_mode": h_mode}
     _, summary, par = run_scene("sphere", comm, sets)
     _, _, ser = run_scene("sphere", SerialComm(), sets)
     assert_same_particles(comm, par, ser)
