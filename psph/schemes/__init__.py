@@ -46,9 +46,10 @@ def source_stamp(files=None) -> str:
 
 
 def cache_dirs(py_file: Path) -> list[Path]:
-    """Every directory numba's locators may keep ``py_file``'s cache in: NUMBA_CACHE_DIR
-    (when set), the in-tree ``__pycache__``, the user-wide cache. Computed with numba's
-    own locator classes, so the paths are numba's."""
+    """Every directory numba's locators may keep ``py_file``'s cache in, in numba's order
+    of preference: NUMBA_CACHE_DIR (when set), the in-tree ``__pycache__``, the user-wide
+    cache. Computed with numba's own locator classes, so the paths are numba's. A missing
+    stamp counts as stale, so a directory numba creates later is checked correctly."""
     try:
         from numba.core import caching
     except ImportError:  # pragma: no cover - numba is a dependency
@@ -86,9 +87,15 @@ def refresh_numba_cache() -> list[Path]:
         for d in cache_dirs(f):
             by_dir.setdefault(d, []).append(f)
     deleted = []
+    primary = {cache_dirs(f)[0] for f in files if cache_dirs(f)}
     for d, fs in by_dir.items():
         if not d.is_dir():
-            continue
+            if d not in primary:
+                continue
+            try:  # the directory numba will use first: stamp it now (numba creates it too)
+                d.mkdir(parents=True, exist_ok=True)
+            except OSError:
+                continue
         stamp_file = d / STAMP_NAME
         try:
             if stamp_file.read_text().strip() == stamp:
