@@ -25,7 +25,9 @@ from tables import fmt, sod_table, table_file  # noqa: E402  (the one table rend
 
 def run_one(scene_name, kernel, scheme, sets):
     cls = get_scene(scene_name)
-    cfg = resolve(cls, {}, {**sets, "kernel": kernel, "scheme": scheme, "progress": "false"})
+    # the method's setup (one H) unless --set h_mode=adaptive: the stored table is fixed-H
+    cfg = resolve(cls, {}, {"h_mode": "fixed", **sets, "kernel": kernel, "scheme": scheme,
+                            "progress": "false"})
     t0 = time.perf_counter()
     try:
         sim = Simulation(cls(cfg), cfg)  # the initial state can already be invalid

@@ -153,7 +153,8 @@ def run_one(case_name, kernel, scheme, variant, extra=None, max_steps=20000, max
     values, schemes = VARIANTS[variant]
     if scheme not in schemes:
         raise ValueError(f"variant {variant!r} is for {'/'.join(schemes)} only")
-    sets = {**case.sets, **values, **(extra or {}),
+    # the stored table is the method's fixed-H setup unless a --set says otherwise
+    sets = {"h_mode": "fixed", **case.sets, **values, **(extra or {}),
             "kernel": kernel, "scheme": scheme, "progress": "false"}
     row = {"case": case_name, "kernel": kernel, "scheme": scheme, "variant": variant}
     for i, (k, _, _) in enumerate(case.metrics):
