@@ -196,13 +196,20 @@ def test_snapshots_carry_checksums_and_a_zeroed_block_is_refused(tmp_path, capsy
     (["sod", "--no-such-flag"], ["unrecognized arguments: --no-such-flag"]),
     (["no_such_file.py"], ["scene file 'no_such_file.py' does not exist"]),
 ])
-def test_guard_rails_one_line_exit_2(args, needles, tmp_path, capsys, monkeypatch):
-    monkeypatch.chdir(tmp_path)
+def test_guard_rails_one_line_exit_2(args, needles, tmp_path):
+    """In a child process with a timeout and a 6 GB address-space limit: without the
+    checks these runs would take years, or memory until the OOM killer comes."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (6 << 30, 6 << 30))
+
     t0 = time.perf_counter()
-    code, _, err = cli(args, capsys)
-    assert code == 2
-    one_line_error(err, *needles)
-    assert time.perf_counter() - t0 < 5  # fails fast, before building anything
+    r = subprocess.run([sys.executable, "-m", "psph.run", *args], cwd=tmp_path, env=env1(),
+                       capture_output=True, text=True, timeout=60, preexec_fn=limit)
+    assert r.returncode == 2, r.stderr[-2000:]
+    one_line_error(r.stderr, *needles)
+    assert time.perf_counter() - t0 < 30  # fails fast, before building anything
     assert list(tmp_path.iterdir()) == []
 
 
