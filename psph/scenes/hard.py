@@ -422,6 +422,16 @@ class Sedov(Scene):
         c = self.cfg
         return self.xi0 * (c.E * t * t / c.rho0) ** 0.2
 
+    @classmethod
+    def valid_until(cls, cfg) -> float:
+        """The blast (R = xi0 (E t^2 / rho0)^(1/5)) reaching the faces of the periodic
+        unit box, where it meets its images: t = sqrt(rho0 / E) (0.5 / xi0)^(5/2)."""
+        return float(np.sqrt(cfg.rho0 / cfg.E) * (0.5 / sedov_xi0(cfg.gamma)) ** 2.5)
+
+    @classmethod
+    def valid_until_reason(cls, cfg) -> str:
+        return "the blast wave reaches the faces of the periodic box and meets its images"
+
     def initial_particles(self):
         c = self.cfg
         x = fcc_box(c.n_cells, -0.5, 1.0)
