@@ -35,8 +35,10 @@ also carry the summation's lattice bias of the uniform background (a constant re
 offset that depends on H/dx only, so it does not fall with resolution at fixed H/dx).
 
 Run: ``python -m psph.run sound_wave`` (128 particles, H = 5 dx, 1280 steps: about 1 s on
-one core after the numba compile); ``python -m psph.run sound_wave3d`` (16^3 = 4096
-particles, H = 2.5 dx, 160 steps, about 10 s on one core).
+one core after the numba compile; DF C4O4 err_rel_v 4.7e-3); ``python -m psph.run
+sound_wave3d`` (16^3 = 4096 particles, H = 4 dx, 160 steps: about 16 s on one core;
+err_rel_v 2.1e-2; at H = 2.5 dx 4 s but 0.44, the lattice error). The order study
+(``tools/convergence.py``) uses H = 40 dx in 1D and A = 1e-6: see its docstring.
 """
 import numpy as np
 
@@ -194,14 +196,14 @@ class SoundWave3D(SoundWave):
     """3D: a cubic lattice of ``n_side``^3 sites in the periodic cube [0, L)^3, planes
     displaced along x by the wave (see the module doc).
 
-    Run: ``python -m psph.run sound_wave3d`` (4096 particles, 160 steps, ~10 s on one
+    Run: ``python -m psph.run sound_wave3d`` (4096 particles, 160 steps, ~16 s on one
     core)."""
     name = "sound_wave3d"
     dim = 3
     summary = "periodic linear sound wave along x, 3D periodic cube, exact (linearised)"
     params = SoundWave.common_params + (
         Param("n_side", 16, "lattice sites per axis (n_side^3 particles)", int, minimum=4),
-        positive("h_over_dx", 2.5, "support radius in lattice spacings (used when H = 0)"),
+        positive("h_over_dx", 4.0, "support radius in lattice spacings (used when H = 0)"),
     )
 
     @classmethod
