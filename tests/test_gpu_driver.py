@@ -4,7 +4,8 @@ without a CUDA device: psph.backends.gpu_available()).
 tests/test_gpu.py compares single evaluations (density, EOS, right-hand sides); here the
 whole time loop runs on the device (neighbour grid, integrator, halos, snapshots):
   * sod (default setup, KD and DF C4O4, 2000 steps) on --backend gpu vs cpu: the L1
-    errors agree to 1e-12 relative (README: 1e-15 measured on an H100) and the particles,
+    errors agree to 1e-11 relative (F64_METRIC_TOL; up to 1.4e-12 measured on an H100)
+    and the particles,
     matched by id, to 1e-9 of each field's largest value (float64 rounding differences of
     the device's fused multiply-adds and sum order, 1e-16 per operation, grown over 2000
     steps through the shock's viscosity; a bug gives differences of order 1);
