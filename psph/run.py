@@ -277,6 +277,20 @@ def _main(argv) -> int:
     except MemoryError:
         return err(f"not enough memory for {scene_cls.name} with this config; lower its "
                    "resolution key (see --list)")
+    except Exception as exc:  # noqa: BLE001 - a scene of the user's own: say where, in one line
+        user_file = getattr(sys.modules.get(scene_cls.__module__), "__file__", None)
+        if not scene_cls.__module__.startswith("psph_user_scene_") or user_file is None:
+            raise
+        import traceback
+        frames = [fr for fr in traceback.extract_tb(exc.__traceback__)
+                  if Path(fr.filename).resolve() == Path(user_file).resolve()]
+        where = f"{frames[-1].filename}:{frames[-1].lineno}" if frames else user_file
+        if isinstance(exc, AttributeError) and str(exc).isidentifier() and str(exc) not in cfg:
+            return err(f"the run needs config key {str(exc)!r}, which scene {scene_cls.name!r} "
+                       f"({user_file}) does not declare: add it to the scene's params, e.g. "
+                       "positive(\"gamma\", 1.4, \"adiabatic index\")")
+        return err(f"scene {scene_cls.name!r} failed while setting up, at {where}: "
+                   f"{type(exc).__name__}: {exc}")
     if comm.rank == 0:
         if args.overwrite:
             removed = clean_outdir(outdir)

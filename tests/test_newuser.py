@@ -258,6 +258,18 @@ def test_scene_file_by_path_and_by_option(tmp_path, capsys):
     code, _, err = cli([broken], capsys)
     assert code == 2
     one_line_error(err, "broken.py", ":3", "RuntimeError: oops second line")
+    src = EXAMPLE.read_text().replace('name = "my_riemann"', 'name = "buggy"')
+    line = "        m = 1.0 / c.n_sph"
+    buggy = tmp_path / "buggy.py"
+    buggy.write_text(src.replace(line, "        m = c.no_such_key"))
+    code, _, err = cli([buggy, "-o", tmp_path / "bug"], capsys)
+    assert code == 2
+    one_line_error(err, "needs config key 'no_such_key'", "does not declare")
+    buggy.write_text(src.replace(line, "        m = 1.0 / 0"))
+    code, _, err = cli([buggy, "-o", tmp_path / "bug"], capsys)
+    assert code == 2
+    one_line_error(err, "scene 'buggy' failed while setting up", "buggy.py:", "ZeroDivisionError")
+    assert not (tmp_path / "bug").exists()
     empty = tmp_path / "empty.py"
     empty.write_text("x = 1\n")
     code, _, err = cli([empty], capsys)
