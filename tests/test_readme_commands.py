@@ -118,8 +118,14 @@ def test_rules_on_known_lines():
 
 
 def _copy_repo(dst: Path) -> None:
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split()
+    r = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT,
+                       capture_output=True, text=True)
+    if r.returncode == 0:
+        files = r.stdout.split()
+    else:  # not a git checkout (an unpacked archive): everything but outputs and caches
+        skip = {".git", ".venv", "out", "__pycache__", ".numba_cache"}
+        files = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*")
+                 if p.is_file() and not skip & set(p.relative_to(ROOT).parts)]
     for rel in files:
         src = ROOT / rel
         if src.is_file():
