@@ -99,6 +99,9 @@ RUN_PARAMS = (
     positive("h_tol", 1e-5, "h_mode = adaptive: relative tolerance of the H_a iteration"),
     Param("h_iter_max", 30, "h_mode = adaptive: iteration cap of the H_a closure "
           "(Newton with bisection)", int, minimum=1),
+    nonneg("h_cap", 8.0, "h_mode = adaptive: H_a at most h_cap x the mean H_a (a particle "
+           "alone in vacuum stops there with fewer neighbours; counted in summary.json "
+           "h_capped; 0: no cap, such a particle stops the run)"),
     Param("h_grow", 1.1, "h_mode = adaptive: search radius (grid cells, halo width) = h_grow "
           "x the largest H_a of the last step, widened when a closure needs more",
           float, minimum=1.0, strict_min=True),

@@ -100,6 +100,8 @@ class Simulation:
         self.halo_fields = (self.scheme.HALO_FIELDS_ADAPTIVE if self.adaptive
                             else self.scheme.HALO_FIELDS)
         self.h_log = []
+        self.h_capped = 0   # particle-evaluations whose H_a sat at the cap h_cap x mean H_a
+        self.h_limit = np.inf
         if backend in ("gpu", "auto"):
             self._pick_device()
         self.backend = make_backend(backend, self.kernel, cfg)
@@ -163,13 +165,19 @@ class Simulation:
             ps.H[ok] = (eta_d(self.cfg, ps.dim) * ps.m[ok] / ps.rho[ok]) ** (1.0 / ps.dim)
 
     def _search_radius(self) -> float:
-        """Halo width and grid cell size: cfg.H, or h_grow x the largest H_a (global)."""
+        """Halo width and grid cell size: cfg.H, or h_grow x the largest H_a (global),
+        at most the cap h_cap x the mean H_a (``self.h_limit``, set here)."""
         if not self.adaptive:
             return self.cfg.H
         n = self.ps.n_owned
-        hmax = float(self.ps.H[:n].max()) if n else 0.0
-        hmax = self.comm.allreduce(hmax, "max")
-        return self.cfg.h_grow * (hmax if hmax > 0 else self.cfg.H)
+        H = self.ps.H[:n]
+        hmax = self.comm.allreduce(float(H.max()) if n else 0.0, "max")
+        hmean = (self.comm.allreduce(float(H.sum()) if n else 0.0)
+                 / max(self.comm.allreduce(int(n)), 1))
+        if not hmax > 0:
+            hmax = hmean = self.cfg.H
+        self.h_limit = self.cfg.h_cap * hmean if self.cfg.h_cap > 0 else np.inf
+        return min(self.cfg.h_grow * hmax, self.h_limit)
 
     def _set_cuts(self, cuts):
         if self.domain.periodic[0]:
@@ -226,7 +234,7 @@ class Simulation:
                 st = b.density(ps)
             if st is None or not self._closure_wider(st, width, last=widen == MAX_WIDEN):
                 break
-            width *= 2.0
+            width = min(2.0 * width, self.h_limit)
             ps.drop_halos()
         with T("eos"):
             b.eos(ps)
@@ -273,6 +281,11 @@ class Simulation:
                                     f"{self.cfg.h_iter_max} iterations (H = {float(ps.H[i]):.6g}); "
                                     "raise h_iter_max or h_tol")
         n_wider = self.comm.allreduce(int(len(wider)))
+        if n_wider and width >= self.h_limit:
+            # at the cap: those particles keep H_a = the cap (fewer than n_ngb
+            # neighbours, H_a independent of rho: zeta = 0); counted, not an error
+            self.h_capped += n_wider
+            return False
         if n_wider and last:
             self._fail(wider, lambda i: f"fewer than n_ngb = {self.cfg.n_ngb:g} neighbours "
                                         f"within H = {width:.6g} ({2 ** MAX_WIDEN}x the "
@@ -548,6 +561,7 @@ class Simulation:
             "timers_s": {k: v for k, v in self.timers.total.items()},
             "balance_log": self.balance_log,
             "neighbour_log": self.h_log,
+            "h_capped": self.h_capped,
             "output_log": self.output_log,
             "interrupted": interrupted,
             "config": dict(cfg),

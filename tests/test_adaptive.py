@@ -309,3 +309,28 @@ def test_restart_bit_identical(tmp_path):
     oa, ob = np.argsort(a.id[: a.n_owned]), np.argsort(b.id[: b.n_owned])
     for k in ("x", "v", "e", "rho", "H"):
         assert np.array_equal(getattr(a, k)[: a.n_owned][oa], getattr(b, k)[: b.n_owned][ob]), k
+
+
+def test_particle_alone_in_vacuum_is_capped_not_fatal():
+    """A particle 1e3 R0 from the ball cannot reach n_ngb neighbours: its H_a stops at
+    h_cap x the mean H_a, the run goes on and counts it (h_capped); with h_cap = 0 the
+    run stops with a message naming the particle."""
+    from psph.driver import SimulationFailure
+    from psph.scenes.sphere import Sphere
+
+    class FarSphere(Sphere):
+        def initial_particles(self):
+            ps = super().initial_particles()
+            n = ps.n + 1
+            return ParticleSet(3, x=np.concatenate([ps.x, np.full((1, 3), 1e3)]),
+                               m=np.append(ps.m, ps.m[0]), e=np.append(ps.e, 1e-3),
+                               rho=np.append(ps.rho, 1.0), id=np.arange(n))
+
+    sets = {"n_particles": "2000", "t_end": "0.02", "kernel": "C4O2", "scheme": "KD",
+            "progress": "false", "n_ngb": "60"}
+    cfg = resolve(Sphere, {}, sets)
+    s = Simulation(FarSphere(cfg), cfg).run()
+    assert s["failed"] is None and s["h_capped"] > 0
+    cfg0 = resolve(Sphere, {}, {**sets, "h_cap": "0"})
+    with pytest.raises(SimulationFailure, match="fewer than n_ngb = 60 neighbours"):
+        Simulation(FarSphere(cfg0), cfg0).run()

@@ -198,4 +198,6 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
             norm *= inv_h
         H[i] = h
         rho[i] = swh * norm
-        zeta[i] = th / tq if tq > 0.0 else 0.0
+        # zeta = 0 where the closure did not set H_a (its root lies beyond h_search: the
+        # driver widens, or at the cap H_a = h_search does not follow rho_a)
+        zeta[i] = th / tq if (tq > 0.0 and done) else 0.0

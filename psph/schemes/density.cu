@@ -192,6 +192,6 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         norm *= inv_h;
     Hp[i] = (double)h;
     rho[i] = (double)(swh * norm);
-    zeta[i] = tq > R(0.0) ? (double)(th / tq) : 0.0;
+    zeta[i] = (tq > R(0.0) && done) ? (double)(th / tq) : 0.0;  // 0: H_a not set by rho_a
 }
 #endif
