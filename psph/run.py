@@ -179,7 +179,7 @@ def main(argv=None) -> int:
             pass
         return 0
     except KeyboardInterrupt:  # Ctrl-C before the run's own handler is in place
-        print("psph: interrupted before the run started; nothing was written", file=sys.stderr)
+        print("psph: interrupted before the run started (no snapshot written)", file=sys.stderr)
         return EXIT_SIGINT
 
 
@@ -300,7 +300,19 @@ def _main(argv) -> int:
     comm.barrier()
     log.open(outdir / LOG_NAME, argv)
     sim.outdir = outdir
+    stop_signals = (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT)
+    previous = {sig: signal.getsignal(sig) for sig in stop_signals}
     install_stop_signals(sim)
+    try:
+        return _run(sim, scene, cfg, comm, args, outdir, log)
+    finally:  # main() called in-process (tests, notebooks) leaves the handlers as it found them
+        for sig, handler in previous.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+
+
+def _run(sim, scene, cfg, comm, args, outdir, log) -> int:
+    from .driver import SimulationFailure, progress_bar
     log(f"{scene.name} ({scene.dim}D), {cfg.scheme} {cfg.kernel}, {sim.n_total} particles "
         f"({sim.n_fluid} fluid), backend {sim.backend.name}, {comm.size} rank(s), "
         f"t = {sim.t:g} -> {cfg.t_end:g}" + (f" (restart of {args.restart})" if args.restart else "")
@@ -328,6 +340,7 @@ def _main(argv) -> int:
         log(format_summary(summary))
     log.close()
     return code
+
 
 def format_summary(s) -> str:
     lines = [f"psph: done, {s['steps']} steps, {s['wall_s']:.2f} s wall "

@@ -302,8 +302,11 @@ def test_python_api_run_and_load(tmp_path):
 
 def test_log_file_has_what_the_run_prints(tmp_path, capsys):
     out = tmp_path / "log"
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)}
     code, _, err = cli(["sod", *SOD, "--set", "t_end=0.0008", "-o", out], capsys)
     assert code == 0
+    # main() in-process leaves the signal handlers as it found them (Ctrl-C still works)
+    assert {s: signal.getsignal(s) for s in before} == before
     log = (out / "psph.log").read_text().splitlines()
     assert log[0].startswith("# ") and "psph.run sod" in log[0]
     printed = [line for line in err.splitlines() if line.startswith("psph:")]
