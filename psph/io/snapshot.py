@@ -7,6 +7,11 @@ Layout (one file per snapshot, ``snap_NNNN.h5``; N particles, d dimensions):
                 n_ranks, code_version, config (the resolved config as JSON),
                 write_mode ("serial", "mpio" or "virtual"), rank_counts (owned
                 particles of each rank, in rank order), write_id (hex token)
+Every dataset is chunked (about 1 MiB per chunk) with HDF5's fletcher32 checksum, in all
+write modes (the collective ``mpio`` one included: HDF5 >= 1.10.2 writes filtered
+datasets collectively); reading a damaged chunk fails, and :func:`verify_snapshot` reads
+them all (``--restart`` does, before anything is written). Files without checksums
+(older psph) still read.
 Owned particles only, in rank order: rank r's particles are rows
 [sum(rank_counts[:r]), sum(rank_counts[:r + 1])). Beside it, ``snap_NNNN.xmf`` (XDMF)
 opens the file in ParaView / VisIt as a point cloud.
