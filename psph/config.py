@@ -110,14 +110,20 @@ RUN_PARAMS = (
     Param("dt_mode", "fixed", "fixed dt, or Courant-limited dt = cfl (H/2) / max vsig",
           str, choices=("fixed", "courant")),
     positive("cfl", 0.3, "Courant number for dt_mode = courant"),
+    nonneg("c_e", 0.25, "energy step limit, both dt_modes: dt <= c_e e_a / |de_a/dt| for "
+           "particles that cool (0: off, the method's fixed dt)"),
+    nonneg("max_retries", 3, "a step that leaves an invalid state (e, rho, p <= 0, NaN) is "
+           "redone from the state before it with dt / 4, at most this often (0: stop at once)",
+           int),
     Param("integrator", "leapfrog", "kick-drift-kick leapfrog (1 force evaluation per step) "
           "or rk2 (Heun, 2 evaluations)", str, choices=("leapfrog", "rk2")),
     Param("av", True, "artificial viscosity on/off", bool),
     nonneg("alpha", 0.5, "AV linear coefficient"),
     nonneg("beta", 1.0, "AV quadratic coefficient"),
     positive("eps", 0.01, "AV softening: mu = H v.r / (r^2 + eps H^2)"),
-    Param("av_kernel", "same", "kernel gradient of the AV and AC terms: same (the run's kernel, "
-          "the method's) or base (the positive CkO2 of the same base: dissipative everywhere)",
+    Param("av_kernel", "base", "kernel gradient of the AV and AC terms: base (the positive CkO2 "
+          "of the same base: dissipative everywhere) or same (the run's kernel, the method's; "
+          "anti-dissipative beyond the O4/O6 kernels' minimum)",
           str, choices=("same", "base")),
     Param("ac", True, "artificial conductivity on/off", bool),
     nonneg("alpha_tc", 0.01, "artificial conductivity coefficient"),
@@ -125,6 +131,10 @@ RUN_PARAMS = (
     Param("df_norm", "S", "DF normalisation: S (S_a = rho_a - m_a W_aa, the method's) or moment "
           "(rho_a sum m_b/rho_b W r^2/(r^2 + eps_df H^2): exact for linear fields with eps_df)",
           str, choices=("S", "moment")),
+    nonneg("df_kd_jump", 20.0, "DF fallback: a particle whose neighbours' pressures differ by "
+           "more than this factor (a strong shock) takes the KD form for the step (0: off)"),
+    nonneg("df_kd_s", 0.1, "DF fallback: a particle with S_a < df_kd_s rho_a (a deficient "
+           "neighbourhood, vacuum edge) takes the KD form for the step (0: off)"),
     nonneg("s_floor", 0.0, "DF regularisation: S_a floored at s_floor * rho_a (0: off)"),
     nonneg("snap_dt", 0.0, "simulation time between snapshots (0: initial and final only)"),
     nonneg("snap_steps", 0, "steps between snapshots (0: off)", int),

@@ -41,10 +41,12 @@ from .kernels import get_kernel
 from .parallel.comm import SerialComm
 from .parallel.balance import global_cuts, imbalance, weighted_cuts
 from .parallel.domain import Domain
-from .particles import FLUID, to_host
+from .particles import FIELDS, FLUID, to_host
 from .schemes import SCHEMES
 from .schemes.common import H_NEEDS_WIDER, H_NO_CONVERGENCE
 
+#: a step below this fraction of cfg.dt stops the run (a collapsing time step)
+DT_COLLAPSE = 1e-4
 #: how often one evaluation may double its search radius for the H_a closure
 MAX_WIDEN = 5
 
@@ -56,6 +58,11 @@ S_MIN_REL = 1e-6
 
 class SimulationFailure(RuntimeError):
     """The run produced a state the equations cannot continue from."""
+
+
+class TimeStepCollapse(SimulationFailure):
+    """The time step fell below DT_COLLAPSE dt (not retried: a smaller step is the
+    problem, not the cure)."""
 
 
 class Timers:
@@ -100,6 +107,9 @@ class Simulation:
         self.halo_fields = (self.scheme.HALO_FIELDS_ADAPTIVE if self.adaptive
                             else self.scheme.HALO_FIELDS)
         self.h_log = []
+        self.retries = []
+        self.fallback_count = 0   # DF particle-evaluations in the KD fallback form
+        self.fluid_evals = 0
         self.h_capped = 0   # particle-evaluations whose H_a sat at the cap h_cap x mean H_a
         self.h_limit = np.inf
         if backend in ("gpu", "auto"):
@@ -248,6 +258,12 @@ class Simulation:
         self._check_rhs(diag)
         with T("dt"):
             self.dt_next = self._dt(diag)
+        if self.dt_next < DT_COLLAPSE * self.cfg.dt:
+            what = ("the energy limit c_e e/|de/dt|" if self.cfg.c_e > 0 else "the Courant limit")
+            hint = "" if self.cfg.get("av_kernel") == "base" else "; try av_kernel=base"
+            raise TimeStepCollapse(
+                f"step {self.step_no} (t = {self.t:.6g}): the time step fell to "
+                f"{self.dt_next:.3g} = {self.dt_next / self.cfg.dt:.2g} dt ({what}){hint}")
         return old
 
     def _fail(self, bad_local, what):
@@ -317,7 +333,13 @@ class Simulation:
         if S is not None:
             # S_a = 0 exactly: a DF particle without neighbours (no force); a positive
             # S_a at rounding level of rho_a would divide the DF sums by noise
-            ok &= ~fluid | (S == 0) | (S > S_MIN_REL * ps.rho[:n])
+            fb = diag.get("fallback")
+            keep = (S == 0) | (S > S_MIN_REL * ps.rho[:n])
+            if fb is not None:  # the KD fallback does not divide by S_a
+                keep |= fb.astype(bool)
+                self.fallback_count += int(fb[fluid].sum())
+                self.fluid_evals += int(fluid.sum())
+            ok &= ~fluid | keep
         bad = xp.flatnonzero(~ok)
 
         def what(i):
@@ -330,9 +352,23 @@ class Simulation:
         self._fail(bad, what)
 
     def _dt(self, diag):
+        """The next step: cfg.dt (fixed) or the Courant and force limits (courant),
+        then in both modes at most c_e e_a / |de_a/dt| over particles that cool (the
+        step cannot take e below (1 - c_e) e); global minimum."""
         cfg = self.cfg
-        if cfg.dt_mode == "fixed":
-            return cfg.dt
+        n = self.ps.n_owned
+        dt = self._dt_limits(diag) if cfg.dt_mode == "courant" else cfg.dt
+        if cfg.c_e > 0 and n:
+            xp, e, de = self.ps.xp, self.ps.e[:n], self.ps.de[:n]
+            cool = (self.ps.kind[:n] == FLUID) & (de < 0)
+            t_e = float(xp.where(cool, e / xp.where(cool, -de, 1.0), np.inf).min())
+            dt = min(dt, cfg.c_e * t_e)
+        if cfg.dt_mode == "fixed" and cfg.c_e == 0:
+            return dt
+        return self.comm.allreduce(dt, "min")
+
+    def _dt_limits(self, diag):
+        cfg = self.cfg
         n = self.ps.n_owned
         dt = cfg.dt
         if self.adaptive:  # per particle: cfl (H_a/2) / vsig_a, cfl sqrt((H_a/2) / |a_a|)
@@ -347,14 +383,14 @@ class Simulation:
                     t_f = float(xp.where(fl & (acc > 0), xp.sqrt(0.5 * H / xp.where(acc > 0, acc, 1.0)),
                                          np.inf).min())
                 dt = min(dt, cfg.cfl * t_c, cfg.cfl * t_f)
-            return self.comm.allreduce(dt, "min")
+            return dt
         vsig = float(diag["vsig"].max()) if n else 0.0
         amax = float(((self.ps.dv[:n] ** 2).sum(axis=1)).max()) ** 0.5 if n else 0.0
         if vsig > 0:
             dt = min(dt, cfg.cfl * 0.5 * cfg.H / vsig)
         if amax > 0:
             dt = min(dt, cfg.cfl * np.sqrt(0.5 * cfg.H / amax))
-        return self.comm.allreduce(dt, "min")
+        return dt
 
     # -- integrators --------------------------------------------------------------------
     def step(self, dt):
@@ -370,6 +406,42 @@ class Simulation:
         if self.comm.size > 1 and every and self.step_no % every == 0:
             with self.timers("balance"):
                 self.rebalance()
+
+    def guarded_step(self, dt) -> None:
+        """One step; if it produces an invalid state (SimulationFailure), the state
+        before it is restored and the step retried with dt / 4, at most
+        cfg.max_retries times (each logged in ``self.retries``); then the failure
+        propagates. Collective: a failure is raised on every rank alike."""
+        if self.cfg.max_retries == 0:
+            self.step(dt)
+            return
+        saved = self._save_state()
+        for attempt in range(self.cfg.max_retries + 1):
+            try:
+                self.step(dt)
+                return
+            except SimulationFailure as exc:
+                if attempt == self.cfg.max_retries or isinstance(exc, TimeStepCollapse):
+                    raise
+                self._restore_state(saved)
+                self.retries.append({"step": self.step_no + 1, "t": self.t, "dt": dt,
+                                     "reason": str(exc)[:300]})
+                self.log(f"step {self.step_no + 1} (t = {self.t:.6g}) retried with dt = "
+                         f"{dt / 4:.3g}: {str(exc)[:160]}")
+                dt *= 0.25
+
+    def _save_state(self):
+        ps, n = self.ps, self.ps.n_owned
+        return ({k: getattr(ps, k)[:n].copy() for k in FIELDS}, n, self.t, self.step_no,
+                self.dt_next, np.array(self.domain.cuts), len(self.balance_log))
+
+    def _restore_state(self, saved) -> None:
+        arrays, n, self.t, self.step_no, self.dt_next, cuts, n_bal = saved
+        for k, a in arrays.items():
+            setattr(self.ps, k, a.copy())
+        self.ps.n_owned = n
+        self.domain.set_cuts(cuts)
+        del self.balance_log[n_bal:]
 
     def rebalance(self) -> None:
         """New slab cuts from the weighted quantiles of x over all ranks (weight: the
@@ -520,7 +592,7 @@ class Simulation:
                 dt = self.dt_next
                 if cfg.t_end - self.t < dt * (1 - 1e-9):
                     dt = cfg.t_end - self.t
-                self.step(dt)
+                self.guarded_step(dt)
                 if progress is not None:
                     progress(self.t, self.step_no)
                 done = self.t >= cfg.t_end * (1 - 1e-12)
@@ -562,6 +634,9 @@ class Simulation:
             "balance_log": self.balance_log,
             "neighbour_log": self.h_log,
             "h_capped": self.h_capped,
+            "retries": self.retries,
+            "df_fallback_fraction": (self.comm.allreduce(self.fallback_count)
+                                     / max(self.comm.allreduce(self.fluid_evals), 1)),
             "output_log": self.output_log,
             "interrupted": interrupted,
             "config": dict(cfg),

@@ -12,6 +12,11 @@ from psph.driver import Simulation
 from psph.scenes import get_scene
 
 
+#: the method's setup: one H, AV with the run's kernel, fixed dt, no retries
+METHOD = {"h_mode": "fixed", "av_kernel": "same", "c_e": 0, "max_retries": 0, "df_kd_jump": 0,
+          "df_kd_s": 0}
+
+
 def run(scene, **sets):
     cls = get_scene(scene)
     cfg = resolve(cls, {}, {"progress": "false", **{k: str(v) for k, v in sets.items()}})
@@ -24,7 +29,7 @@ def run(scene, **sets):
     ("DF", "C4O4", 6e-3),
 ])
 def test_sod_l1_rho(scheme, kernel, l1_max):
-    s = run("sod", scheme=scheme, kernel=kernel, h_mode="fixed")
+    s = run("sod", scheme=scheme, kernel=kernel, **METHOD)
     m = s["metrics"]
     assert s["failed"] is None and abs(s["t"] - 0.2) < 1e-12
     assert m["L1_rho"] <= l1_max, m["L1_rho"]
@@ -43,8 +48,8 @@ def test_sod_l1_rho(scheme, kernel, l1_max):
 
 def test_sod_converges_with_resolution():
     """Halving H and the spacing together reduces L1(rho) (KD C4O4)."""
-    coarse = run("sod", scheme="KD", kernel="C4O4", n_sph=1000, H=0.04, dt=2e-4, h_mode="fixed")
-    fine = run("sod", scheme="KD", kernel="C4O4", h_mode="fixed")
+    coarse = run("sod", scheme="KD", kernel="C4O4", n_sph=1000, H=0.04, dt=2e-4, **METHOD)
+    fine = run("sod", scheme="KD", kernel="C4O4", **METHOD)
     assert fine["metrics"]["L1_rho"] < 0.75 * coarse["metrics"]["L1_rho"]
 
 

@@ -23,10 +23,17 @@ from psph.scenes import get_scene
 from tables import fmt, sod_table, table_file  # noqa: E402  (the one table renderer)
 
 
+#: the method's setup (psph's defaults add adaptive H, AV with the base kernel, the
+#: energy step limit and step retries)
+METHOD = {"h_mode": "fixed", "av_kernel": "same", "c_e": "0", "max_retries": "0",
+          "df_kd_jump": "0", "df_kd_s": "0"}
+
+
 def run_one(scene_name, kernel, scheme, sets):
     cls = get_scene(scene_name)
-    # the method's setup (one H) unless --set h_mode=adaptive: the stored table is fixed-H
-    cfg = resolve(cls, {}, {"h_mode": "fixed", **sets, "kernel": kernel, "scheme": scheme,
+    # the method's setup (one H, AV with the run's kernel, fixed dt, no retries) unless a
+    # --set says otherwise: the stored table is that setup's
+    cfg = resolve(cls, {}, {**METHOD, **sets, "kernel": kernel, "scheme": scheme,
                             "progress": "false"})
     t0 = time.perf_counter()
     try:

@@ -90,8 +90,11 @@ CASES = {
 }
 
 #: variant name: (config values, schemes it applies to); a variant is run only for those
+METHOD = {"h_mode": "fixed", "av_kernel": "same", "c_e": "0", "max_retries": "0",
+          "df_kd_jump": "0", "df_kd_s": "0"}
 VARIANTS = {
     "default": ({}, ("KD", "DF")),
+    "psph": ({}, ("KD", "DF")),  # psph's defaults: the scene's h_mode, av_kernel=base, c_e, retries
     "df_reg": ({"df_norm": "moment", "eps_df": "0.01"}, ("DF",)),
     "s_floor": ({"s_floor": "0.5"}, ("DF",)),
     "av_base": ({"av_kernel": "base"}, ("KD", "DF")),
@@ -153,8 +156,10 @@ def run_one(case_name, kernel, scheme, variant, extra=None, max_steps=20000, max
     values, schemes = VARIANTS[variant]
     if scheme not in schemes:
         raise ValueError(f"variant {variant!r} is for {'/'.join(schemes)} only")
-    # the stored table is the method's fixed-H setup unless a --set says otherwise
-    sets = {"h_mode": "fixed", **case.sets, **values, **(extra or {}),
+    # the method's setup (fixed H, AV with the run's kernel, fixed dt rules, no retries)
+    # for every variant but "psph", which runs the scene's own defaults
+    base = {} if variant == "psph" else METHOD
+    sets = {**base, **case.sets, **values, **(extra or {}),
             "kernel": kernel, "scheme": scheme, "progress": "false"}
     row = {"case": case_name, "kernel": kernel, "scheme": scheme, "variant": variant}
     for i, (k, _, _) in enumerate(case.metrics):

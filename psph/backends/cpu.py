@@ -253,9 +253,11 @@ class CPUBackend:
                             self.gcb, self.high_order, ps.dv, ps.de, vsig)
             return {"vsig": vsig}
         S = np.empty(n)
+        fallback = np.zeros(n, np.uint8)
         self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.m, ps.kind, g.me, *common,
                         self.H, self.n, self.qc, self.gc, self.normw, self.normf, self.w0,
                         cfg.av, cfg.alpha, cfg.beta, cfg.eps, cfg.ac, cfg.alpha_tc,
                         cfg.eps_df, cfg.s_floor, cfg.df_norm == "moment", self.gc_av,
-                        self.adaptive, ps.H, Hs, self.sigma, ps.dv, ps.de, vsig, S)
-        return {"vsig": vsig, "S": S}
+                        self.adaptive, ps.H, Hs, self.sigma, cfg.df_kd_jump, cfg.df_kd_s,
+                        ps.dv, ps.de, vsig, S, fallback)
+        return {"vsig": vsig, "S": S, "fallback": fallback}

@@ -510,10 +510,12 @@ class GPUBackend:
             out = {"vsig": vsig}
         else:
             S = cp.empty(n)
+            fallback = cp.zeros(n, cp.uint8)
             self._launch("rhs", "rhs_df", g.n, *head, Hw, r(self.normw), r(self.normf),
                          r(self.w0), *av, r(cfg.eps_df), r(cfg.s_floor), HZ, r(self.sigma),
+                         r(cfg.get("df_kd_jump", 0.0)), r(cfg.get("df_kd_s", 0.0)), fallback,
                          dv, de, vsig, S)
-            out = {"vsig": vsig, "S": S}
+            out = {"vsig": vsig, "S": S, "fallback": fallback}
         if host:
             ps.dv[:n] = dv[:n].get()
             ps.de[:n] = de[:n].get()

@@ -146,7 +146,11 @@ class StrongShock(RiemannTube):
     one loaded core)."""
     name = "strong_shock"
     summary = "strong shock tube (Toro test 3, p ratio 1e5), 1D, exact Riemann solution"
-    defaults = {"H": 0.02, "t_end": 0.012, "dt": 1e-3, "dt_mode": "courant", "cfl": 0.3}
+    # df_kd_jump = 2: DF particles within a pressure ratio of 2 of the 1e5 jump take the
+    # KD form (measured, DF C4O4: L1(rho) 0.065, 21 % of particle-steps; with the general
+    # 20 DF stops at step 69, the time step collapsing on cooling particles near the jump)
+    defaults = {"H": 0.02, "t_end": 0.012, "dt": 1e-3, "dt_mode": "courant", "cfl": 0.3,
+                "df_kd_jump": 2.0}
     params = _riemann_params(1.0, 0.0, 1000.0, 1.0, 0.0, 0.01, 1000, 1.4)
 
     def extra_terms(self, ps, t, window, ref):
@@ -247,7 +251,10 @@ class Noh(Scene):
     name = "noh"
     dim = 1
     summary = "planar Noh problem (wall heating), 1D, exact solution"
-    defaults = {"H": 0.02, "t_end": 0.6, "dt": 1e-2, "dt_mode": "courant", "cfl": 0.3}
+    # df_kd_jump = 10 (measured, DF C4O4: runs, L1(rho) 0.26, 9 % of particle-steps in
+    # the KD form; with the general 20 DF stops at t = 0.31, the time step collapsing)
+    defaults = {"H": 0.02, "t_end": 0.6, "dt": 1e-2, "dt_mode": "courant", "cfl": 0.3,
+                "df_kd_jump": 10.0}
     params = (
         Param("n_sph", 500, "particles per unit length at rho0 (m = rho0 / n_sph)", int,
               minimum=1, strict_min=True),

@@ -28,7 +28,8 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const int2* __restrict__ ranges, real H, real normw,
                                   real normf, real w0, real alpha, real beta, real eps,
                                   real alpha_tc, real eps_df, real s_floor,
-                                  const Vec2* __restrict__ HZ, real sigma,
+                                  const Vec2* __restrict__ HZ, real sigma, real kd_jump,
+                                  real kd_s, unsigned char* __restrict__ fallback,
                                   double* __restrict__ dv, double* __restrict__ de,
                                   double* __restrict__ vsig, double* __restrict__ S)
 {
@@ -58,6 +59,12 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     real Sa = ta.x - pa.w * w0;
 #endif
     int nnb = 0;         // neighbours in the DF sums (0: isolated)
+    real k0 = R(0.0);    // the KD form of the fallback (psph/schemes/df.py)
+    real k1 = R(0.0);
+    real k2 = R(0.0);
+    real kwork = R(0.0);
+    real p_lo = ta.y, p_hi = ta.y;  // pressure range of the neighbourhood
+    const real pa_rho2 = ta.w;
     real g0 = R(0.0);    // sum m_b (p_a - p_b) r_ab W / (rho_b r^2)
     real g1 = R(0.0);
     real g2 = R(0.0);
@@ -98,6 +105,20 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                 div += pb.w * vr * wr;
                 msum += pb.w * wr * r2;
             }
+            if (kd_jump > R(0.0) || kd_s > R(0.0)) {
+                p_lo = tb.y < p_lo ? tb.y : p_lo;
+                p_hi = tb.y > p_hi ? tb.y : p_hi;
+#if ADAPTIVE
+                const real fk = R(0.5) * (kernel_f_h(r, Ha, sigma) + kernel_f_h(r, Hb, sigma));
+#else
+                const real fk = kernel_f(q) * normf;
+#endif
+                const real ck = pb.w * (pa_rho2 + tb.w) * fk;
+                k0 += ck * dx0;
+                k1 += ck * dx1;
+                k2 += ck * dx2;
+                kwork += pb.w * vr * fk;
+            }
 #if USE_AV || USE_AC
 #if ADAPTIVE
             const real f = R(0.5) * (kernel_f_h_av(r, Ha, sigma) + kernel_f_h_av(r, Hb, sigma));
@@ -132,6 +153,20 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
             dv[i * DIM + a] = 0.0;
         de[i] = 0.0;
         vsig[i] = 0.0;
+        return;
+    }
+    fallback[i] = 0;
+    if ((kd_jump > R(0.0) && p_hi > kd_jump * p_lo) || (kd_s > R(0.0) && Sa < kd_s * ta.x)) {
+        // a discontinuity or a deficient neighbourhood: the KD form (psph/schemes/df.py)
+        fallback[i] = 1;
+        dv[i * DIM] = (double)(-k0 + a0);
+        if (DIM > 1)
+            dv[i * DIM + (DIM > 1 ? 1 : 0)] = (double)(-k1 + a1);
+        if (DIM > 2)
+            dv[i * DIM + (DIM > 2 ? 2 : 0)] = (double)(-k2 + a2);
+        de[i] = (double)(pa_rho2 * kwork + heat);
+        vsig[i] = (double)vmax;
+        S[i] = (double)Sa;
         return;
     }
 #if DF_MOMENT

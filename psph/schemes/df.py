@@ -25,6 +25,15 @@ position has r_ab = 0 and contributes nothing; a particle with no neighbour with
 (counted; S_a is set to 0) feels no DF force, while S_a <= 1e-6 rho_a with neighbours
 (an order-6 kernel with too few neighbours) stops the run.
 
+Fallback to the KD form, per particle and step (a posteriori limiting in its simplest
+form, DESIGN.md 1c): where the pressure ratio among the particle's neighbours exceeds
+``df_kd_jump`` (a strong shock or contact: DF's differences of p over a jump of 1e5 wreck
+e) or S_a < ``df_kd_s`` rho_a (a deficient neighbourhood: vacuum edge, where 1/S_a
+blows up), the particle's pressure force and p dV work are KD's,
+-sum m_b (p_a/rho_a^2 + p_b/rho_b^2) grad W_ab and (p_a/rho_a^2) sum m_b v_ab . grad W_ab
+(with the mean gradient of H_a and H_b in adaptive mode); AV and AC as for DF. The
+fallback particles are counted (``fallback`` = 1) and reported as a fraction.
+
 Adaptive support radii (h_mode = adaptive): gather form, every DF sum of particle a
 uses W_ab(H_a) over r < H_a and S_a = rho_a - m_a W_aa(H_a) (still exact for linear
 fields on a lattice, whatever H_a); the AV and AC terms use the symmetrised gradient
@@ -46,12 +55,14 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
         H, n, qc, gc, normw, normf, w0, use_av, alpha, beta, eps, use_ac, alpha_tc,
         eps_df, s_floor, moment_norm, gc_av, adaptive, Ha_arr, Hs, sigma,
-        dv, de, vsig, S):
+        kd_jump, kd_s, dv, de, vsig, S, fallback):
     """Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
     ``normf`` = sigma / H^(d+2), ``w0`` = W(0); ``gc_av`` is the kernel gradient used
     by the AV and AC terms (the kernel's own, or the positive base kernel CkO2).
     With ``adaptive`` the support radii are ``Ha_arr`` / ``Hs`` (sorted) and H, normw,
-    normf, w0 are unused (module doc)."""
+    normf, w0 are unused (module doc). Fallback to the KD form per particle (module
+    doc): ``kd_jump`` (pressure ratio, 0: off) and ``kd_s`` (S_a / rho_a, 0: off);
+    ``fallback[i]`` = 1 where it was used."""
     dim = x.shape[1]
     H2 = H * H
     inv_H = 1.0 / H
@@ -86,6 +97,13 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         msum = 0.0  # sum (m_b / rho_b) W r^2 / (r^2 + eps_df H^2), for df_norm = moment
         heat = 0.0
         nnb = 0     # neighbours in the DF sums (0: isolated)
+        k0 = 0.0    # the KD form of the fallback: sum m_b (p_a/rho_a^2 + p_b/rho_b^2) grad W
+        k1 = 0.0
+        k2 = 0.0
+        kwork = 0.0  # sum m_b v_ab . grad W
+        p_lo = p[i]  # pressure range of the neighbourhood
+        p_hi = p[i]
+        pa_rho2 = p[i] / (rho[i] * rho[i])
         vmax = c[i]
         for k in range(lo.shape[1]):
             for j in range(lo[i, k], hi[i, k]):
@@ -123,6 +141,21 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                     g2 += gp * dx2
                     div += ms[j] * vr * wr
                     msum += ms[j] * wr * r2
+                if kd_jump > 0.0 or kd_s > 0.0:
+                    if ps[j] < p_lo:
+                        p_lo = ps[j]
+                    if ps[j] > p_hi:
+                        p_hi = ps[j]
+                    if adaptive:
+                        fk = 0.5 * (kernel_f_h(r, Ha, sigma, n, gc, dim)
+                                    + kernel_f_h(r, Hb, sigma, n, gc, dim))
+                    else:
+                        fk = kernel_f(q, n, gc) * normf
+                    ck = ms[j] * (pa_rho2 + ps[j] / (rhos[j] * rhos[j])) * fk
+                    k0 += ck * dx0
+                    k1 += ck * dx1
+                    k2 += ck * dx2
+                    kwork += ms[j] * vr * fk
                 if use_av or use_ac:
                     if adaptive:
                         f = 0.5 * (kernel_f_h(r, Ha, sigma, n, gc_av, dim)
@@ -146,6 +179,19 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                 if w > vmax:
                     vmax = w
         Sa = S[i]
+        fallback[i] = 0
+        if (kd_jump > 0.0 and p_hi > kd_jump * p_lo) or (kd_s > 0.0 and Sa < kd_s * rho[i]):
+            # a discontinuity (pressure ratio within H_a above kd_jump) or a deficient
+            # neighbourhood (free surface): the KD form for this particle and step
+            fallback[i] = 1
+            dv[i, 0] = -k0 + a0
+            if dim > 1:
+                dv[i, 1] = -k1 + a1
+            if dim > 2:
+                dv[i, 2] = -k2 + a2
+            de[i] = pa_rho2 * kwork + heat
+            vsig[i] = vmax
+            continue
         if moment_norm:
             Sa = rho[i] * msum
         if s_floor > 0.0 and Sa < s_floor * rho[i]:
