@@ -192,6 +192,9 @@ def check_linear(ps, x, deep, g, A, p, rho):
 
 
 LINEAR = [(1, 81, 6.0), (2, 25, 3.0), (3, 19, 2.6)]
+#: the DF operator itself, without the per-particle KD fallback (with the O6 kernels at
+#: 2.6-3 spacings S_a / rho_a is below df_kd_s = 0.1 on these lattices)
+PURE_DF = {"df_kd_jump": 0.0, "df_kd_s": 0.0}
 
 
 @pytest.mark.parametrize("dim,n,h_over_dx", LINEAR)
@@ -206,7 +209,7 @@ def test_df_exact_for_linear_fields_irregular_H(dim, n, h_over_dx, kernel, eps_d
     x, c, H, deep, g, A, p, v, dx = linear_case(dim, n, h_over_dx, irregular=True)
     rho = np.full(len(x), 1.3)
     cfg = adaptive_cfg(kernel=kernel, scheme="DF", av=False, ac=False, gamma=1.4,
-                       df_norm="moment", eps_df=eps_df)
+                       df_norm="moment", eps_df=eps_df, **PURE_DF)
     ps = ParticleSet(dim, x=x, v=v, m=rho * dx ** dim, rho=rho, e=p / (0.4 * rho), H=H)
     evaluate(ps, cfg, density=False, width=H.max() * 1.01)
     check_linear(ps, x, deep, g, A, p, rho)
@@ -223,7 +226,7 @@ def test_df_S_form_uses_own_H(dim, n, h_over_dx, kernel):
     rho = np.array([(m * kern.w(np.sqrt(((x - xi) ** 2).sum(axis=1)), Hi)).sum()
                     for xi, Hi in zip(x, H)])
     cfg = adaptive_cfg(kernel=kernel, scheme="DF", av=False, ac=False, gamma=1.4,
-                       H=h_over_dx * dx)
+                       H=h_over_dx * dx, **PURE_DF)
     ps = ParticleSet(dim, x=x, v=v, m=m, rho=rho, e=p / (0.4 * rho), H=H)
     evaluate(ps, cfg, density=False, width=H.max() * 1.01)
     check_linear(ps, x, deep, g, A, p, rho)
@@ -334,3 +337,27 @@ def test_particle_alone_in_vacuum_is_capped_not_fatal():
     cfg0 = resolve(Sphere, {}, {**sets, "h_cap": "0"})
     with pytest.raises(SimulationFailure, match="fewer than n_ngb = 60 neighbours"):
         Simulation(FarSphere(cfg0), cfg0).run()
+
+
+@pytest.mark.parametrize("h_mode", ["fixed", "adaptive"])
+def test_df_fallback_is_the_kd_force_at_a_jump(h_mode):
+    """1D lattice with a pressure jump of 100: DF particles whose neighbourhood spans it
+    take the KD form (their dv equals KD's pressure force with the same mean kernel
+    gradient), the others keep DF's; far from the jump nothing falls back."""
+    dx, n = 0.01, 200
+    x = lattice(1, n, dx)
+    p = np.where(x[:, 0] < 1.0, 100.0, 1.0)
+    rho = np.ones(n)
+    over = dict(kernel="C4O2", av=False, ac=False, gamma=1.4, H=0.05, df_kd_jump=20.0,
+                df_kd_s=0.0, h_mode=h_mode)
+    out = {}
+    for scheme in ("DF", "KD"):
+        cfg = adaptive_cfg(scheme=scheme, **over)
+        ps = ParticleSet(1, x=x, m=rho * dx, rho=rho, e=p / (0.4 * rho), H=np.full(n, 0.05))
+        diag, _ = evaluate(ps, cfg, density=False, width=0.0501)
+        out[scheme] = (ps.dv[:n, 0].copy(), diag)
+    fb = out["DF"][1]["fallback"].astype(bool)
+    near = np.abs(x[:, 0] - 1.0) < 0.05
+    assert fb[near].all() and not fb[np.abs(x[:, 0] - 1.0) > 0.06].any()
+    kd = out["KD"][0][fb]
+    np.testing.assert_allclose(out["DF"][0][fb], kd, rtol=1e-12, atol=1e-12 * np.abs(kd).max())

@@ -37,7 +37,10 @@ def test_df_exact_for_linear_fields(dim, kernel, opts):
     A = rng.normal(size=(dim, dim))   # grad v
     p = 5.0 + (x - c) @ g
     v = (x - c) @ A.T
-    cfg = make_cfg(kernel=kernel, scheme="DF", H=H, av=False, ac=False, **opts)
+    # the DF operator itself, without the per-particle KD fallback (df_kd_*: the O6
+    # kernels at 2.6-3 spacings have S_a / rho_a below its threshold on these lattices)
+    cfg = make_cfg(kernel=kernel, scheme="DF", H=H, av=False, ac=False, df_kd_jump=0.0,
+                   df_kd_s=0.0, **opts)
     ps = ParticleSet(dim, x=x, v=v, m=m, e=np.ones(len(x)))
     diag, _ = evaluate(ps, cfg)
     # replace p by the linear field (e follows, so the EOS is consistent) and rerun rhs

@@ -100,7 +100,7 @@ VARIANTS = {
     "av_base": ({"av_kernel": "base"}, ("KD", "DF")),
     "df_reg_av_base": ({"df_norm": "moment", "eps_df": "0.01", "av_kernel": "base"}, ("DF",)),
 }
-DEFAULT_VARIANTS = ("default", "df_reg", "s_floor", "av_base", "df_reg_av_base")
+DEFAULT_VARIANTS = ("default", "df_reg", "s_floor", "av_base", "df_reg_av_base", "psph")
 
 COLUMNS = ("case", "kernel", "scheme", "variant", "passed", "status", "fail_step", "fail_t",
            "reason", "metric", "value", "metric2", "value2", "metric3", "value3", "steps", "wall_s",
@@ -288,8 +288,13 @@ def markdown(rows, cases, kernels, cols, command):
     out = [f"<!-- made by: {command} -->",
            "Stability suite (`tools/stability_suite.py`): each run survived to t_end (ok, "
            "with the case's metrics) or failed at the step, time and reason given. "
+           "Columns other than `psph` run the method's setup (`"
+           + " ".join(f"{k}={x}" for k, x in METHOD.items()) + "`) plus their variant; `psph` "
+           "runs psph's defaults (each scene's h_mode and numerics, av_kernel=base, the energy "
+           "step limit c_e, step retries, DF's per-particle KD fallback). "
            "Variants: " + "; ".join(f"`{v}` = `{' '.join(f'{k}={x}' for k, x in VARIANTS[v][0].items())}`"
-                                    f" ({'/'.join(VARIANTS[v][1])})" for v in variants_of(cols) if v != "default")
+                                    f" ({'/'.join(VARIANTS[v][1])})" for v in variants_of(cols)
+                                    if v not in ("default", "psph"))
            + ". Step N = the step it failed in (1 = the first); the reason names the first bad "
            "particle's bad value and how many were bad. Scenes and metrics: "
            "`psph/scenes/hard.py` (vacuum_edge: `psph/scenes/sphere.py`).", ""]

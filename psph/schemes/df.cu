@@ -156,7 +156,8 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
         return;
     }
     fallback[i] = 0;
-    if ((kd_jump > R(0.0) && p_hi > kd_jump * p_lo) || (kd_s > R(0.0) && Sa < kd_s * ta.x)) {
+    if (nnb > 0 && ((kd_jump > R(0.0) && p_hi > kd_jump * p_lo)
+                    || (kd_s > R(0.0) && Sa < kd_s * ta.x))) {
         // a discontinuity or a deficient neighbourhood: the KD form (psph/schemes/df.py)
         fallback[i] = 1;
         dv[i * DIM] = (double)(-k0 + a0);

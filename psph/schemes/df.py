@@ -180,7 +180,8 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                     vmax = w
         Sa = S[i]
         fallback[i] = 0
-        if (kd_jump > 0.0 and p_hi > kd_jump * p_lo) or (kd_s > 0.0 and Sa < kd_s * rho[i]):
+        if nnb > 0 and ((kd_jump > 0.0 and p_hi > kd_jump * p_lo)
+                        or (kd_s > 0.0 and Sa < kd_s * rho[i])):
             # a discontinuity (pressure ratio within H_a above kd_jump) or a deficient
             # neighbourhood (free surface): the KD form for this particle and step
             fallback[i] = 1
