@@ -278,9 +278,14 @@ def test_config_options_match_numba(option, dim):
 @pytest.mark.parametrize("dim", [1, 2, 3])
 @pytest.mark.parametrize("scheme", SCHEMES)
 def test_float32_within_tolerance(dim, scheme):
+    """float32 against numba's float64. DF's per-particle KD fallback is a threshold
+    decision (a pressure ratio, S_a / rho_a) that float32 rounding flips for particles
+    at the threshold of a random set (seen on an H100: 3 failures with it on), so it is
+    off here; its branch is compared in float64 by every other test."""
     tol = FLOAT32_TOL[scheme]
     for kernel in ("C2O2", "C4O4", "C6O6"):
-        err, *_ = _run_both(dim, kernel, scheme, seed=7 * dim, dtype="float32")
+        err, *_ = _run_both(dim, kernel, scheme, seed=7 * dim, dtype="float32",
+                            cfg_over={"df_kd_jump": 0.0, "df_kd_s": 0.0})
         REPORT[f"float32 {dim}D {scheme} {kernel}"] = err
         bad = _checked(err, tol)
         assert not bad, (kernel, bad)
