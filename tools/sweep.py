@@ -1,13 +1,15 @@
 """Speed against error: every scene x kernel x scheme x resolution, one CSV, plots.
 
     python tools/sweep.py [--scenes sod,shu_osher,sphere,sod_spherical] [--kernels all]
-        [--schemes KD,DF] [--levels 0,1] [--h-modes ratio,fixed] [--backend cpu]
+        [--schemes KD,DF] [--levels 0,1] [--h-modes ratio,fixed,adaptive] [--backend cpu]
         [--csv docs/sweep.csv] [--plots docs/figs] [--set KEY=VALUE ...]
 
 Resolution: level k multiplies the particle number per unit length by 2^k (1D) or the
 particle count by 2^k (3D: spacing / 2^(1/3)). Two ways to scale the support radius H:
 ``ratio`` keeps H / dx fixed (H shrinks with the spacing: the consistent limit),
-``fixed`` keeps the method's H of level 0 (more neighbours at finer levels). The time
+``fixed`` keeps the method's H of level 0 (more neighbours at finer levels); both run the
+method's setup (h_mode = fixed). ``adaptive`` runs psph's defaults (per-particle H_a,
+n_ngb kept, the scene's robustness options), changing only the resolution key. The time
 step follows H in ``ratio`` mode. Each run records the scene's errors, wall time,
 particle updates per second and survival (step and reason of failure).
 
@@ -36,8 +38,32 @@ FIELDS = ["scene", "kernel", "scheme", "level", "h_mode", "backend", "n_fluid", 
           "status", "sets"]
 
 
+#: the method's setup, for the sweep modes ratio and fixed (one H for all particles)
+METHOD = {"h_mode": "fixed", "av_kernel": "same", "c_e": 0, "max_retries": 0,
+          "df_kd_jump": 0, "df_kd_s": 0}
+
+
 def resolution(scene, level, h_mode):
-    """--set overrides of one resolution level (see module doc)."""
+    """--set overrides of one resolution level (see module doc): ``ratio`` and ``fixed``
+    run the method's setup (h_mode = fixed in the config); ``adaptive`` runs psph's
+    defaults (h_mode = adaptive, its n_ngb, the scene's numerics): only the resolution
+    key changes, and dt with it."""
+    f = 2.0 ** level
+    if h_mode == "adaptive":
+        out = {"h_mode": "adaptive"}
+        if scene == "sod":
+            return {**out, "n_sph": int(1000 * f), "dt": 2e-4 / f}
+        if scene == "shu_osher":
+            return {**out, "n_sph": int(125 * f), "dt": 4e-4 / f}
+        if scene == "sphere":
+            return {**out, "n_particles": int(20_000 * f)}
+        if scene == "sod_spherical":
+            return {**out, "n_sph": int(round(24 * f ** (1 / 3)))}
+        raise SystemExit(f"sweep: no resolution rule for scene {scene!r}")
+    return {**METHOD, **_method_resolution(scene, level, h_mode)}
+
+
+def _method_resolution(scene, level, h_mode):
     f = 2.0 ** level
     if scene == "sod":
         n, H, dt = 1000 * f, 0.04, 2e-4
@@ -65,7 +91,8 @@ def resolution(scene, level, h_mode):
 
 
 def _derived_H(scene, sets):
-    return resolve(get_scene(scene), {}, {k: str(v) for k, v in sets.items()}).H
+    return resolve(get_scene(scene), {}, {**{k: str(v) for k, v in METHOD.items()},
+                                          **{k: str(v) for k, v in sets.items()}}).H
 
 
 def run_one(scene, kernel, scheme, level, h_mode, backend, extra):
@@ -181,7 +208,7 @@ def main(argv=None):
     ap.add_argument("--kernels", default="all")
     ap.add_argument("--schemes", default="KD,DF")
     ap.add_argument("--levels", default="0,1")
-    ap.add_argument("--h-modes", default="ratio,fixed")
+    ap.add_argument("--h-modes", default="ratio,fixed,adaptive")
     ap.add_argument("--backend", default="cpu")
     ap.add_argument("--csv", default="docs/sweep.csv")
     ap.add_argument("--plots", default="docs/figs")
