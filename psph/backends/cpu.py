@@ -15,6 +15,7 @@ from numba import njit, prange
 
 from ..kernels import get_kernel
 from ..schemes import SCHEMES
+from ..schemes.common import pair_r2
 
 # Cell keys are int64; this many cells per axis still fits in 3D.
 MAX_CELLS_PER_AXIS = 2_000_000
@@ -86,22 +87,6 @@ class Grid:
 
 
 @njit(parallel=True, cache=True)
-def _count_neighbours_each(n_owned, x, xs, lo, hi, H, out):
-    H2 = H * H
-    for i in prange(n_owned):
-        cnt = 0
-        for k in range(lo.shape[1]):
-            for j in range(lo[i, k], hi[i, k]):
-                r2 = 0.0
-                for a in range(x.shape[1]):
-                    d = x[i, a] - xs[j, a]
-                    r2 += d * d
-                if r2 < H2:
-                    cnt += 1
-        out[i] = cnt - 1
-
-
-@njit(parallel=True, cache=True)
 def _count_within(n_owned, x, xs, lo, hi, Ha, out):
     """Particles within Ha[i] of owned particle i, self included."""
     for i in prange(n_owned):
@@ -109,19 +94,16 @@ def _count_within(n_owned, x, xs, lo, hi, Ha, out):
         cnt = 0
         for k in range(lo.shape[1]):
             for j in range(lo[i, k], hi[i, k]):
-                r2 = 0.0
-                for a in range(x.shape[1]):
-                    d = x[i, a] - xs[j, a]
-                    r2 += d * d
-                if r2 < H2:
+                if pair_r2(x, i, xs, j) < H2:
                     cnt += 1
         out[i] = cnt
 
 
 def _count_neighbours(n_owned, x, xs, lo, hi, H):
+    """Neighbours (r < H, self excluded) summed over the owned particles."""
     out = np.zeros(n_owned, np.int64)
-    _count_neighbours_each(n_owned, x, xs, lo, hi, H, out)
-    return float(out.sum())
+    _count_within(n_owned, x, xs, lo, hi, np.full(n_owned, float(H)), out)
+    return float(out.sum() - n_owned)
 
 
 def build_grid(x, n_owned, H) -> Grid:

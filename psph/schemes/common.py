@@ -47,6 +47,16 @@ def kernel_f(q, n, gc):
 
 
 @njit(cache=True, inline="always")
+def pair_r2(x, i, xs, j):
+    """|x_i - xs_j|^2, the components summed in axis order."""
+    r2 = 0.0
+    for a in range(x.shape[1]):
+        d = x[i, a] - xs[j, a]
+        r2 += d * d
+    return r2
+
+
+@njit(cache=True, inline="always")
 def viscosity_pi(vr, r2, H, eps, alpha, beta, cbar, rhobar):
     """Pi_ab = (-alpha cbar mu + beta mu^2) / rhobar for approaching pairs (v_ab.r_ab < 0),
     mu_ab = H v_ab.r_ab / (r^2 + eps H^2); 0 for receding pairs."""
@@ -75,10 +85,7 @@ def density(n_owned, x, kind, xs, ms, lo, hi, H, n, qc, norm, rho):
         s = 0.0
         for k in range(lo.shape[1]):
             for j in range(lo[i, k], hi[i, k]):
-                r2 = 0.0
-                for a in range(dim):
-                    d = x[i, a] - xs[j, a]
-                    r2 += d * d
+                r2 = pair_r2(x, i, xs, j)
                 if r2 < H2:
                     s += ms[j] * kernel_w(np.sqrt(r2) * inv_H, n, qc)
         rho[i] = s * norm
@@ -150,10 +157,7 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
             th = 0.0    # sum m (d w(q) + q^2 g(q)), run's kernel
             for k in range(lo.shape[1]):
                 for j in range(lo[i, k], hi[i, k]):
-                    r2 = 0.0
-                    for a in range(dim):
-                        d = x[i, a] - xs[j, a]
-                        r2 += d * d
+                    r2 = pair_r2(x, i, xs, j)
                     if r2 < h2:
                         q = np.sqrt(r2) * inv_h
                         wb = kernel_w(q, n, qcb)
