@@ -97,10 +97,6 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         msum = 0.0  # sum (m_b / rho_b) W r^2 / (r^2 + eps_df H^2), for df_norm = moment
         heat = 0.0
         nnb = 0     # neighbours in the DF sums (0: isolated)
-        k0 = 0.0    # the KD form of the fallback: sum m_b (p_a/rho_a^2 + p_b/rho_b^2) grad W
-        k1 = 0.0
-        k2 = 0.0
-        kwork = 0.0  # sum m_b v_ab . grad W
         p_lo = p[i]  # pressure range of the neighbourhood
         p_hi = p[i]
         pa_rho2 = p[i] / (rho[i] * rho[i])
@@ -141,21 +137,10 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                     g2 += gp * dx2
                     div += ms[j] * vr * wr
                     msum += ms[j] * wr * r2
-                if kd_jump > 0.0 or kd_s > 0.0:
-                    if ps[j] < p_lo:
-                        p_lo = ps[j]
-                    if ps[j] > p_hi:
-                        p_hi = ps[j]
-                    if adaptive:
-                        fk = 0.5 * (kernel_f_h(r, Ha, sigma, n, gc, dim)
-                                    + kernel_f_h(r, Hb, sigma, n, gc, dim))
-                    else:
-                        fk = kernel_f(q, n, gc) * normf
-                    ck = ms[j] * (pa_rho2 + ps[j] / (rhos[j] * rhos[j])) * fk
-                    k0 += ck * dx0
-                    k1 += ck * dx1
-                    k2 += ck * dx2
-                    kwork += ms[j] * vr * fk
+                if ps[j] < p_lo:
+                    p_lo = ps[j]
+                if ps[j] > p_hi:
+                    p_hi = ps[j]
                 if use_av or use_ac:
                     if adaptive:
                         f = 0.5 * (kernel_f_h(r, Ha, sigma, n, gc_av, dim)
@@ -183,8 +168,47 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         if nnb > 0 and ((kd_jump > 0.0 and p_hi > kd_jump * p_lo)
                         or (kd_s > 0.0 and Sa < kd_s * rho[i])):
             # a discontinuity (pressure ratio within H_a above kd_jump) or a deficient
-            # neighbourhood (free surface): the KD form for this particle and step
+            # neighbourhood (free surface): the KD form for this particle and step, from
+            # a second walk over its neighbours (rare: the first walk stays lean)
             fallback[i] = 1
+            k0 = 0.0    # sum m_b (p_a/rho_a^2 + p_b/rho_b^2) grad W
+            k1 = 0.0
+            k2 = 0.0
+            kwork = 0.0  # sum m_b v_ab . grad W
+            for k in range(lo.shape[1]):
+                for j in range(lo[i, k], hi[i, k]):
+                    if j == me[i]:
+                        continue
+                    dx0 = x[i, 0] - xs[j, 0]
+                    r2 = dx0 * dx0
+                    vr = dx0 * (v[i, 0] - vs[j, 0])
+                    dx1 = 0.0
+                    dx2 = 0.0
+                    if dim > 1:
+                        dx1 = x[i, 1] - xs[j, 1]
+                        r2 += dx1 * dx1
+                        vr += dx1 * (v[i, 1] - vs[j, 1])
+                    if dim > 2:
+                        dx2 = x[i, 2] - xs[j, 2]
+                        r2 += dx2 * dx2
+                        vr += dx2 * (v[i, 2] - vs[j, 2])
+                    if adaptive:
+                        Hb = Hs[j]
+                        hm = max(Ha, Hb)
+                        if r2 >= hm * hm or r2 == 0.0:
+                            continue
+                        r = np.sqrt(r2)
+                        fk = 0.5 * (kernel_f_h(r, Ha, sigma, n, gc, dim)
+                                    + kernel_f_h(r, Hb, sigma, n, gc, dim))
+                    else:
+                        if r2 >= H2 or r2 == 0.0:
+                            continue
+                        fk = kernel_f(np.sqrt(r2) * inv_Ha, n, gc) * normf
+                    ck = ms[j] * (pa_rho2 + ps[j] / (rhos[j] * rhos[j])) * fk
+                    k0 += ck * dx0
+                    k1 += ck * dx1
+                    k2 += ck * dx2
+                    kwork += ms[j] * vr * fk
             dv[i, 0] = -k0 + a0
             if dim > 1:
                 dv[i, 1] = -k1 + a1
