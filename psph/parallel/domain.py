@@ -131,6 +131,9 @@ class Domain:
                                  f"than twice the halo width {H:g} (2 H)")
         self.width = H
         size, me = self.comm.size, self.comm.rank
+        if size == 1 and not any(self.periodic):
+            self._plan = None  # one rank, no periodic face: no halo at all
+            return
         xp = ps.xp
         x0 = ps.x[:, 0]
         shifts = [0.0]
@@ -200,6 +203,8 @@ class Domain:
 
     def update_halos(self, ps, fields) -> None:
         """Refresh halo copies of ``fields`` from their sources (see the contract)."""
+        if self._plan is None:
+            return
         send_idx, n_recv, images = self._plan
         n0 = ps.n_owned
         for name in fields:
