@@ -260,7 +260,15 @@ class Simulation:
             self.dt_next = self._dt(diag)
         if self.dt_next < DT_COLLAPSE * self.cfg.dt:
             what = ("the energy limit c_e e/|de/dt|" if self.cfg.c_e > 0 else "the Courant limit")
-            hint = "" if self.cfg.get("av_kernel") == "base" else "; try av_kernel=base"
+            cfg = self.cfg
+            if cfg.get("av_kernel") != "base" and not cfg.kernel.endswith("O2"):
+                hint = "; try av_kernel=base"  # the O4/O6 gradient beyond its minimum cools
+            elif cfg.scheme == "DF" and not 0 < cfg.get("df_kd_jump", 0) <= 2:
+                hint = "; try df_kd_jump=2 (the KD form near strong jumps) or scheme=KD"
+            elif cfg.kernel[3] == "6":
+                hint = "; try an order-4 kernel (kernel=" + cfg.kernel[:3] + "4)"
+            else:
+                hint = "; try a smaller cfl or dt"
             raise TimeStepCollapse(
                 f"step {self.step_no} (t = {self.t:.6g}): the time step fell to "
                 f"{self.dt_next:.3g} = {self.dt_next / self.cfg.dt:.2g} dt ({what}){hint}")
