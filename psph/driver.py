@@ -14,7 +14,12 @@ One evaluation of the right-hand side (the stage names are the timer names):
     eos         p, c from rho, e
     halos_rho   halo copies of the scheme's HALO_FIELDS (rho, p, c; adaptive: + H, zeta)
     rhs         dv/dt, de/dt of the scheme (KD or DF) with AV and AC
-    dt          global minimum of the Courant and force limits (dt_mode = courant)
+    dt          global minimum of cfg.dt (fixed) or the Courant and force limits
+                (courant), and of the energy limit c_e e / |de/dt|; a step below
+                DT_COLLAPSE dt stops the run with a hint
+
+After the corrector the kept e is checked; a step whose state is invalid is redone
+from the state before it with dt / 4, at most max_retries times (guarded_step).
 
 Leapfrog step (kick-drift-kick, one evaluation, velocities predicted for the AV):
     x += dt (v + dt/2 a);  v_pred = v + dt a;  e_pred = e + dt de
@@ -258,21 +263,27 @@ class Simulation:
         self._check_rhs(diag)
         with T("dt"):
             self.dt_next = self._dt(diag)
-        if self.dt_next < DT_COLLAPSE * self.cfg.dt:
-            what = ("the energy limit c_e e/|de/dt|" if self.cfg.c_e > 0 else "the Courant limit")
-            cfg = self.cfg
-            if cfg.get("av_kernel") != "base" and not cfg.kernel.endswith("O2"):
-                hint = "; try av_kernel=base"  # the O4/O6 gradient beyond its minimum cools
-            elif cfg.scheme == "DF" and not 0 < cfg.get("df_kd_jump", 0) <= 2:
-                hint = "; try df_kd_jump=2 (the KD form near strong jumps) or scheme=KD"
-            elif cfg.kernel[3] == "6":
-                hint = "; try an order-4 kernel (kernel=" + cfg.kernel[:3] + "4)"
-            else:
-                hint = "; try a smaller cfl or dt"
-            raise TimeStepCollapse(
-                f"step {self.step_no} (t = {self.t:.6g}): the time step fell to "
-                f"{self.dt_next:.3g} = {self.dt_next / self.cfg.dt:.2g} dt ({what}){hint}")
+        self._check_dt()
         return old
+
+    def _check_dt(self) -> None:
+        """Collective (dt_next is a global minimum): stop with TimeStepCollapse when the
+        step fell below DT_COLLAPSE dt, naming the option most likely to help."""
+        if self.dt_next >= DT_COLLAPSE * self.cfg.dt:
+            return
+        what = ("the energy limit c_e e/|de/dt|" if self.cfg.c_e > 0 else "the Courant limit")
+        cfg = self.cfg
+        if cfg.get("av_kernel") != "base" and not cfg.kernel.endswith("O2"):
+            hint = "; try av_kernel=base"  # the O4/O6 gradient beyond its minimum cools
+        elif cfg.scheme == "DF" and not 0 < cfg.get("df_kd_jump", 0) <= 2:
+            hint = "; try df_kd_jump=2 (the KD form near strong jumps) or scheme=KD"
+        elif cfg.kernel[3] == "6":
+            hint = "; try an order-4 kernel (kernel=" + cfg.kernel[:3] + "4)"
+        else:
+            hint = "; try a smaller cfl or dt"
+        raise TimeStepCollapse(
+            f"step {self.step_no} (t = {self.t:.6g}): the time step fell to "
+            f"{self.dt_next:.3g} = {self.dt_next / self.cfg.dt:.2g} dt ({what}){hint}")
 
     def _fail(self, bad_local, what):
         """Collective: if any rank has a bad particle, raise with the first one's
