@@ -57,6 +57,27 @@ def pair_r2(x, i, xs, j):
 
 
 @njit(cache=True, inline="always")
+def pair_geometry(x, v, i, xs, vs, j, dim):
+    """(dx0, dx1, dx2, r^2, v_ab . r_ab) of owned particle i and sorted particle j,
+    r_ab = r_a - r_b, v_ab = v_a - v_b; the unused components are 0. The one pair set-up
+    of the KD and DF loops (same order of operations in every loop)."""
+    dx0 = x[i, 0] - xs[j, 0]
+    r2 = dx0 * dx0
+    vr = dx0 * (v[i, 0] - vs[j, 0])
+    dx1 = 0.0
+    dx2 = 0.0
+    if dim > 1:
+        dx1 = x[i, 1] - xs[j, 1]
+        r2 += dx1 * dx1
+        vr += dx1 * (v[i, 1] - vs[j, 1])
+    if dim > 2:
+        dx2 = x[i, 2] - xs[j, 2]
+        r2 += dx2 * dx2
+        vr += dx2 * (v[i, 2] - vs[j, 2])
+    return dx0, dx1, dx2, r2, vr
+
+
+@njit(cache=True, inline="always")
 def viscosity_pi(vr, r2, H, eps, alpha, beta, cbar, rhobar):
     """Pi_ab = (-alpha cbar mu + beta mu^2) / rhobar for approaching pairs (v_ab.r_ab < 0),
     mu_ab = H v_ab.r_ab / (r^2 + eps H^2); 0 for receding pairs."""

@@ -43,7 +43,8 @@ as in KD.
 import numpy as np
 from numba import njit, prange
 
-from .common import FROZEN, conductivity_theta, kernel_f, kernel_f_h, kernel_w, viscosity_pi
+from .common import (FROZEN, conductivity_theta, kernel_f, kernel_f_h, kernel_w,
+                     pair_geometry, viscosity_pi)
 
 NAME = "DF"
 HALO_FIELDS = ("rho", "p", "c")
@@ -105,19 +106,7 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
             for j in range(lo[i, k], hi[i, k]):
                 if j == me[i]:
                     continue
-                dx0 = x[i, 0] - xs[j, 0]
-                r2 = dx0 * dx0
-                vr = dx0 * (v[i, 0] - vs[j, 0])
-                dx1 = 0.0
-                dx2 = 0.0
-                if dim > 1:
-                    dx1 = x[i, 1] - xs[j, 1]
-                    r2 += dx1 * dx1
-                    vr += dx1 * (v[i, 1] - vs[j, 1])
-                if dim > 2:
-                    dx2 = x[i, 2] - xs[j, 2]
-                    r2 += dx2 * dx2
-                    vr += dx2 * (v[i, 2] - vs[j, 2])
+                dx0, dx1, dx2, r2, vr = pair_geometry(x, v, i, xs, vs, j, dim)
                 Hb = H
                 if adaptive:
                     Hb = Hs[j]
@@ -179,19 +168,7 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                 for j in range(lo[i, k], hi[i, k]):
                     if j == me[i]:
                         continue
-                    dx0 = x[i, 0] - xs[j, 0]
-                    r2 = dx0 * dx0
-                    vr = dx0 * (v[i, 0] - vs[j, 0])
-                    dx1 = 0.0
-                    dx2 = 0.0
-                    if dim > 1:
-                        dx1 = x[i, 1] - xs[j, 1]
-                        r2 += dx1 * dx1
-                        vr += dx1 * (v[i, 1] - vs[j, 1])
-                    if dim > 2:
-                        dx2 = x[i, 2] - xs[j, 2]
-                        r2 += dx2 * dx2
-                        vr += dx2 * (v[i, 2] - vs[j, 2])
+                    dx0, dx1, dx2, r2, vr = pair_geometry(x, v, i, xs, vs, j, dim)
                     if adaptive:
                         Hb = Hs[j]
                         hm = max(Ha, Hb)

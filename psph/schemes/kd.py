@@ -24,7 +24,8 @@ mu_ab with Hbar = (H_a + H_b) / 2. For an O2 kernel G_a = grad W(H_a) / Omega_a.
 import numpy as np
 from numba import njit, prange
 
-from .common import FROZEN, conductivity_theta, kernel_f, kernel_f_h, viscosity_pi
+from .common import (FROZEN, conductivity_theta, kernel_f, kernel_f_h, pair_geometry,
+                     viscosity_pi)
 
 NAME = "KD"
 HALO_FIELDS = ("rho", "p", "c")
@@ -66,20 +67,7 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
             for j in range(lo[i, k], hi[i, k]):
                 if j == me[i]:
                     continue
-                dx0 = x[i, 0] - xs[j, 0]
-                dv0 = v[i, 0] - vs[j, 0]
-                r2 = dx0 * dx0
-                vr = dx0 * dv0
-                dx1 = 0.0
-                dx2 = 0.0
-                if dim > 1:
-                    dx1 = x[i, 1] - xs[j, 1]
-                    r2 += dx1 * dx1
-                    vr += dx1 * (v[i, 1] - vs[j, 1])
-                if dim > 2:
-                    dx2 = x[i, 2] - xs[j, 2]
-                    r2 += dx2 * dx2
-                    vr += dx2 * (v[i, 2] - vs[j, 2])
+                dx0, dx1, dx2, r2, vr = pair_geometry(x, v, i, xs, vs, j, dim)
                 if adaptive:
                     Hb = Hs[j]
                     hm = max(Ha, Hb)
