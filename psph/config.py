@@ -153,15 +153,27 @@ RUN_PARAMS = (
 
 #: n_ngb = 0 means these (particles within H_a, self included)
 DEFAULT_NGB = {1: 10.0, 2: 40.0, 3: 100.0}
-#: c_d of n_ngb = c_d eta^d (psph.backends.cpu.NGB_VOLUME)
-_NGB_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
+#: c_d of n_ngb = c_d eta^d: the number of particles inside a support radius of eta
+#: spacings (m / rho)^(1/d), self included, on a uniform set
+NGB_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
+
+#: the method's setup (one H, AV with the run's kernel, its fixed dt rules, no retries,
+#: pure DF): what its figures and the method's tables and columns run with
+METHOD_SETUP = {"h_mode": "fixed", "av_kernel": "same", "c_e": "0", "max_retries": "0",
+                "df_kd_jump": "0", "df_kd_s": "0"}
+
+
+def eta_d(cfg, dim) -> float:
+    """eta^d of the closure H_a = eta (m_a / rho_a)^(1/d), from the target neighbour
+    number: eta^d = n_ngb / c_d."""
+    return cfg.n_ngb / NGB_VOLUME[dim]
 
 
 def check_n_ngb(n_ngb, kernel, dim) -> None:
     """The closure rho~(H) H^d = m eta^d has a root only if eta^d exceeds the self term
     sigma w(0) of the base kernel: n_ngb > c_d sigma w(0)."""
     from .kernels import get_kernel
-    least = _NGB_VOLUME[dim] * get_kernel(kernel[:3] + "2", dim).w0(1.0)
+    least = NGB_VOLUME[dim] * get_kernel(kernel[:3] + "2", dim).w0(1.0)
     if not n_ngb > least:
         raise ConfigError(f"n_ngb={n_ngb!r} is too small for {kernel} in {dim}D; allowed: "
                           f"n_ngb > {least:.3g} (the self term alone; use 2-3x that or more)")

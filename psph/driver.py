@@ -175,7 +175,7 @@ class Simulation:
         cfg.H where a scene gives no density."""
         ps.H[:] = self.cfg.H
         if self.adaptive:
-            from .backends.cpu import eta_d
+            from .config import eta_d
             ok = ps.rho > 0
             ps.H[ok] = (eta_d(self.cfg, ps.dim) * ps.m[ok] / ps.rho[ok]) ** (1.0 / ps.dim)
 

@@ -7,14 +7,12 @@ C4O4: about 1.10). The default setup (h_mode = adaptive, n_ngb = 10): the adapti
 issue's bound 2.5e-3 for KD and DF C4O4 (measured 2.22e-3 and 2.29e-3)."""
 import pytest
 
-from psph.config import resolve
+from psph.config import METHOD_SETUP, resolve
 from psph.driver import Simulation
 from psph.scenes import get_scene
 
 
-#: the method's setup: one H, AV with the run's kernel, fixed dt, no retries
-METHOD = {"h_mode": "fixed", "av_kernel": "same", "c_e": 0, "max_retries": 0, "df_kd_jump": 0,
-          "df_kd_s": 0}
+METHOD = METHOD_SETUP  # the method's setup (psph.config)
 
 
 def run(scene, **sets):

@@ -23,10 +23,7 @@ from psph.scenes import get_scene
 from tables import fmt, sod_table, table_file  # noqa: E402  (the one table renderer)
 
 
-#: the method's setup (psph's defaults add adaptive H, AV with the base kernel, the
-#: energy step limit and step retries)
-METHOD = {"h_mode": "fixed", "av_kernel": "same", "c_e": "0", "max_retries": "0",
-          "df_kd_jump": "0", "df_kd_s": "0"}
+from psph.config import METHOD_SETUP as METHOD  # noqa: E402
 
 
 def run_one(scene_name, kernel, scheme, sets):

@@ -89,9 +89,7 @@ CASES = {
                         bounds=(("R_sph_rel_err", "abs", 0.05, "|R_sph/R - 1| > 0.05"),)),
 }
 
-#: variant name: (config values, schemes it applies to); a variant is run only for those
-METHOD = {"h_mode": "fixed", "av_kernel": "same", "c_e": "0", "max_retries": "0",
-          "df_kd_jump": "0", "df_kd_s": "0"}
+from psph.config import METHOD_SETUP as METHOD  # noqa: E402
 VARIANTS = {
     "default": ({}, ("KD", "DF")),
     "psph": ({}, ("KD", "DF")),  # psph's defaults: the scene's h_mode, av_kernel=base, c_e, retries

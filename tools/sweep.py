@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from psph.config import parse_set, resolve
+from psph.config import METHOD_SETUP, parse_set, resolve
 from psph.kernels import KERNELS
 from psph.scenes import get_scene
 
@@ -39,8 +39,7 @@ FIELDS = ["scene", "kernel", "scheme", "level", "h_mode", "backend", "n_fluid", 
 
 
 #: the method's setup, for the sweep modes ratio and fixed (one H for all particles)
-METHOD = {"h_mode": "fixed", "av_kernel": "same", "c_e": 0, "max_retries": 0,
-          "df_kd_jump": 0, "df_kd_s": 0}
+METHOD = METHOD_SETUP
 
 
 def resolution(scene, level, h_mode):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..config import eta_d
 from ..kernels import get_kernel
 from ..schemes import SCHEMES
 from ..schemes.common import pair_r2
@@ -131,17 +132,6 @@ def build_grid(x, n_owned, H) -> Grid:
     hi = np.empty((n_owned, nr), np.int64)
     _ranges(n_owned, ic, nc, skeys, lo, hi)
     return Grid(order, me[:n_owned], lo, hi)
-
-
-#: c_d of n_ngb = c_d eta^d: the number of particles inside a support radius of eta
-#: spacings (m / rho)^(1/d), self included, on a uniform set
-NGB_VOLUME = {1: 2.0, 2: np.pi, 3: 4.0 * np.pi / 3.0}
-
-
-def eta_d(cfg, dim) -> float:
-    """eta^d of the closure H_a = eta (m_a / rho_a)^(1/d), from the target neighbour
-    number: eta^d = n_ngb / c_d."""
-    return cfg.n_ngb / NGB_VOLUME[dim]
 
 
 class CPUBackend:

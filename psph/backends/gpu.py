@@ -311,7 +311,7 @@ class GPUBackend:
         self.compact = compact
         self.adaptive = cfg.get("h_mode", "fixed") == "adaptive"
         if self.adaptive:
-            from .cpu import eta_d
+            from ..config import eta_d
             self.eta_d = eta_d(cfg, d)
         srcs = build_sources(d, kernel.name, cfg.scheme, cfg.av, cfg.ac, self.dtype, self.nsub,
                              compact, cfg.get("av_kernel", "same"), cfg.get("df_norm", "S"),

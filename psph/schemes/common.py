@@ -97,7 +97,6 @@ def conductivity_theta(alpha_tc, pa, pb, ea, eb, rhobar):
 def density(n_owned, x, kind, xs, ms, lo, hi, H, n, qc, norm, rho):
     """rho_a = sum_b m_b W_ab over all neighbours, self term included, for owned FLUID
     particles; FROZEN particles keep their rho. ``norm`` = sigma / H^d."""
-    dim = x.shape[1]
     H2 = H * H
     inv_H = 1.0 / H
     for i in prange(n_owned):
