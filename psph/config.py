@@ -102,8 +102,9 @@ RUN_PARAMS = (
     nonneg("h_cap", 8.0, "h_mode = adaptive: H_a at most h_cap x the mean H_a (a particle "
            "alone in vacuum stops there with fewer neighbours; counted in summary.json "
            "h_capped; 0: no cap, such a particle stops the run)"),
-    Param("h_grow", 1.1, "h_mode = adaptive: search radius (grid cells, halo width) = h_grow "
-          "x the largest H_a of the last step, widened when a closure needs more",
+    Param("h_grow", 1.1, "h_mode = adaptive: each H_a may grow to h_grow x its last value "
+          "in one evaluation, within the search radius (grid cells, halo width) h_grow x "
+          "the largest H_a; a closure that needs more doubles both and repeats",
           float, minimum=1.0, strict_min=True),
     nonneg("t_end", 0.2, "end time"),
     positive("dt", 1e-4, "time step (dt_mode = fixed) or its upper bound (courant)"),
@@ -147,6 +148,9 @@ RUN_PARAMS = (
           str, choices=("float64", "float32")),
     Param("gpu_nsub", 2, "GPU grid cells per H (2: fewer candidates; 1: the CPU grid, same sums)",
           int, choices=(1, 2)),
+    Param("gpu_lists", True, "GPU, h_mode = adaptive: per-particle neighbour lists from the "
+          "closure's first pass, walked by its later passes and the rhs (same sums as the "
+          "grid walk, fewer candidates)", bool),
     Param("progress", True, "show a progress bar on a terminal", bool),
 )
 

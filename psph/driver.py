@@ -244,7 +244,10 @@ class Simulation:
                 except ValueError as exc:  # a periodic box shorter than two halo widths
                     raise SimulationFailure(f"step {self.step_no} (t = {self.t:.6g}): {exc}") from None
             with T("neighbours"):
-                b.neighbours(ps, width if self.adaptive else None)
+                if self.adaptive:  # each H_a may grow to min(grow H_a, width)
+                    b.neighbours(ps, width, self.cfg.h_grow * 2.0 ** widen)
+                else:
+                    b.neighbours(ps)
             with T("density"):
                 st = b.density(ps)
             if st is None or not self._closure_wider(st, width, last=widen == MAX_WIDEN):
@@ -303,9 +306,11 @@ class Simulation:
         raise SimulationFailure(msgs[0])
 
     def _closure_wider(self, st, width, last) -> bool:
-        """Collective: True if some particle's H_a closure has its root beyond the
-        search radius ``width`` (the caller doubles it and repeats); raises for a
-        closure that did not converge, or still needs more at the last widening."""
+        """Collective: True if some particle's H_a closure has its root beyond its
+        bracket top min(grow H_a, width) (the caller doubles grow and the search radius
+        ``width``, up to the cap, and repeats); raises for a closure that did not
+        converge, or still needs more at the last widening. A particle whose top is the
+        cap (H_a = width = h_limit) is capped, not widened."""
         xp = self.ps.xp
         status = st["status"]
         wider = xp.flatnonzero(status == H_NEEDS_WIDER)
@@ -316,7 +321,9 @@ class Simulation:
                                     f"{self.cfg.h_iter_max} iterations (H = {float(ps.H[i]):.6g}); "
                                     "raise h_iter_max or h_tol")
         n_wider = self.comm.allreduce(int(len(wider)))
-        if n_wider and width >= self.h_limit:
+        # a root beyond the top: H_a = top; below width it can still grow
+        n_grow = self.comm.allreduce(int((ps.H[wider] < width).sum())) if n_wider else 0
+        if n_wider and width >= self.h_limit and not n_grow:
             # at the cap: those particles keep H_a = the cap (fewer than n_ngb
             # neighbours, H_a independent of rho: zeta = 0); counted, not an error
             self.h_capped += n_wider
@@ -601,6 +608,7 @@ class Simulation:
             self.snapshot(reason="initial")
         failure = None
         wall0 = last_ckpt = time.perf_counter()
+        timers0 = dict(self.timers.total)  # the loop's own stage times: less the set-up's
         steps0 = self.step_no
         interrupted = False
         try:
@@ -650,6 +658,8 @@ class Simulation:
             "failed": failure,
             "metrics": self.metrics() if failure is None and not interrupted else None,
             "timers_s": {k: v for k, v in self.timers.total.items()},
+            "loop_timers_s": {k: v - timers0.get(k, 0.0) for k, v in self.timers.total.items()
+                              if k != "setup"},
             "balance_log": self.balance_log,
             "neighbour_log": self.h_log,
             "h_capped": self.h_capped,

@@ -354,26 +354,30 @@ def test_mean_neighbours_matches_cpu():
 #: the set's H, so the halos (H wide) cover every H_a, sparse spots included; 3D
 #: above the C6 self term (n_ngb > 28.4)
 ADAPTIVE_NGB = {1: 12.0, 2: 20.0, 3: 60.0}
+LAST_GRID = {}  # the GPU grid of the last _run_both_adaptive (its neighbour lists)
 
 
-def _run_both_adaptive(dim, kernel, scheme, seed, **opts):
+def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, **opts):
     """CPU and GPU on copies of one random set in adaptive mode: the closure (H, rho,
     zeta compared on their own), then the rhs on identical inputs (the CPU's rho, p, c,
-    H, zeta, halos refreshed). The search radius is the set's H."""
+    H, zeta, halos refreshed). The search radius is the set's H; ``grow`` > 0 bounds
+    each H_a by grow x its start. ``cpu_opts``: run a second GPU backend with these
+    options in place of the numba one."""
     ps0, dom, H = random_set(dim, seed, h_scale=1.6)
     cfg = make_cfg(kernel=kernel, scheme=scheme, H=H, av=True, ac=True, alpha=1.0,
                    alpha_tc=0.5, h_mode="adaptive", n_ngb=ADAPTIVE_NGB[dim], h_tol=1e-10,
                    h_iter_max=50, h_grow=1.25)
     ps0.H[:] = 0.5 * H
     k = get_kernel(kernel, dim)
-    cpu = CPUBackend(k, cfg)
+    cpu = CPUBackend(k, cfg) if cpu_opts is None else gpu.GPUBackend(k, cfg, **cpu_opts)
     dev = gpu.GPUBackend(k, cfg, **opts)
     pc, pg = copy.deepcopy(ps0), copy.deepcopy(ps0)
     st = {}
     for name, b, ps in (("cpu", cpu, pc), ("gpu", dev, pg)):
-        b.neighbours(ps, H)
+        b.neighbours(ps, H, grow)
         st[name] = b.density(ps)
         b.eos(ps)
+    LAST_GRID["gpu"] = dev.grid
     assert (st["cpu"]["status"] == 0).all() and (st["gpu"]["status"] == 0).all()
     n = pc.n_owned
     err = {f: _rel(getattr(pg, f)[:n], getattr(pc, f)[:n]) for f in ("rho", "p", "c", "H", "zeta")}
@@ -418,6 +422,44 @@ def test_adaptive_bitwise_with_cpu_order(dim, scheme):
         err = _run_both_adaptive(dim, kernel, scheme, seed=70 + dim, nsub=1, fmad=False)
         REPORT[f"adaptive bitwise {dim}D {scheme} {kernel}"] = err
         assert max(err.values()) == 0.0, (kernel, err)
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_adaptive_lists_grow_match_numba(dim, scheme):
+    """Per-particle bracket tops (grow = 1.7: every root below its top) on both
+    backends: the closure's lists hold r < max(top_a, top_b) and are used (most lists
+    within their capacity); GPU equals numba to rounding, and bit for bit with nsub = 1
+    and fmad off."""
+    for i, kernel in enumerate(("C2O2", "C4O4", "C6O6")):
+        err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i, grow=1.7)
+        REPORT[f"adaptive lists grow {dim}D {scheme} {kernel}"] = err
+        g = LAST_GRID["gpu"]
+        assert g.K > 0
+        used = ((g.lcount >= 0) & (g.lcount <= g.K)).sum()
+        assert int(used) >= 0.9 * g.n_owned, (int(used), g.n_owned, g.K)
+        bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
+        assert not bad, (kernel, bad)
+        err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i, grow=1.7,
+                                 nsub=1, fmad=False)
+        assert max(err.values()) == 0.0, (kernel, err)
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+@pytest.mark.parametrize("cap", [None, 8, 40])
+def test_adaptive_lists_equal_grid_walk(dim, scheme, cap):
+    """The lists change which loop finds the pairs, not the sums: GPU with lists (their
+    own capacity, or a capacity of 8 / 40 that most / some lists overflow, so those
+    particles walk the grid) is bit-identical to GPU without lists."""
+    for grow in (0.0, 1.7):
+        err = _run_both_adaptive(dim, "C4O4", scheme, seed=950 + dim, grow=grow,
+                                 cpu_opts={"lists": False}, list_cap=cap)
+        g = LAST_GRID["gpu"]
+        assert g.K == (cap or g.K) and g.K > 0
+        assert max(err.values()) == 0.0, (grow, err)
 
 
 def test_adaptive_sources_compile():

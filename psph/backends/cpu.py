@@ -163,12 +163,14 @@ class CPUBackend:
         self.eta_d = eta_d(cfg, kernel.dim) if self.adaptive else 0.0
         self.grid = None
 
-    def neighbours(self, ps, h_search=None) -> None:
+    def neighbours(self, ps, h_search=None, grow=0.0) -> None:
         """Stage 'neighbours': sort all particles by cell (cells of size H, or of the
         search radius ``h_search`` >= every H_a in adaptive mode) and find the key
-        ranges."""
+        ranges. ``grow`` > 0: the next closure lets each H_a grow to at most
+        min(grow H_a, h_search) (0: to h_search)."""
         self.grid = build_grid(ps.x, ps.n_owned, self.H if h_search is None else h_search)
         self.h_search = h_search
+        self.grow = float(grow or 0.0)
 
     def neighbour_counts(self, ps):
         """Particles within H_a of each owned particle, self included (the number the
@@ -194,7 +196,7 @@ class CPUBackend:
         density_adaptive(n, ps.x, ps.kind, ps.m, g.sorted(ps.x), g.sorted(ps.m), g.lo, g.hi,
                          self.sigma, self.n, self.qc, self.gc, self.qcb, self.gcb,
                          self.high_order, self.eta_d, cfg.h_tol, cfg.h_iter_max,
-                         self.h_search, ps.H, ps.rho, ps.zeta, status, iters)
+                         self.h_search, self.grow, ps.H, ps.rho, ps.zeta, status, iters)
         return {"status": status, "iters": iters}
 
     def eos(self, ps) -> None:

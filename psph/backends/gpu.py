@@ -241,6 +241,7 @@ class GPUGrid:
         self.order, self.scell, self.ranges = order, scell, ranges
         self.xmin = xmin
         self.n, self.n_owned = n, n_owned
+        self.lists, self.lcount, self.K = None, None, 0  # set by an adaptive density
 
     @property
     def n_cells(self) -> int:
@@ -283,12 +284,18 @@ class GPUBackend:
     ``maxrreg`` register cap of the rhs kernels (default 80: 24 warps per SM instead of
                16 at the compiler's 117, small spills, rhs 18% faster on an H100;
                None: the compiler's choice).
+    ``lists``  adaptive mode: per-particle neighbour lists written by the closure's
+               first pass and walked by its later passes and the rhs (default True;
+               ``cfg.gpu_lists`` if declared; off with ``compact``). Their capacity
+               follows the longest list of the last evaluation (+15 %), within
+               ``list_mem`` (default 0.3) of the device memory; a longer list is not
+               used (that particle walks the grid's candidates): same sums either way.
     """
 
     name = "gpu"
 
     def __init__(self, kernel, cfg, dtype=None, nsub=None, fmad=True, compact=False,
-                 maxrreg=80):
+                 maxrreg=80, lists=None, list_mem=0.3, list_cap=None):
         import cupy
 
         self.cp = cupy
@@ -311,8 +318,17 @@ class GPUBackend:
         self.compact = compact
         self.adaptive = cfg.get("h_mode", "fixed") == "adaptive"
         if self.adaptive:
-            from ..config import eta_d
+            from ..config import eta_d, NGB_VOLUME
             self.eta_d = eta_d(cfg, d)
+            self.n_ngb = NGB_VOLUME[d] * self.eta_d
+        if lists is None:
+            lists = getattr(cfg, "gpu_lists", True)
+        self.lists = bool(lists) and self.adaptive and not compact
+        self.list_mem = float(list_mem)
+        self.list_cap = list_cap  # a fixed capacity (tests); None: adaptive
+        self.list_k = None        # capacity of the next evaluation's lists
+        self.list_max = 0         # longest list of the last evaluation
+        self.grow = 0.0
         srcs = build_sources(d, kernel.name, cfg.scheme, cfg.av, cfg.ac, self.dtype, self.nsub,
                              compact, cfg.get("av_kernel", "same"), cfg.get("df_norm", "S"),
                              self.adaptive)
@@ -359,13 +375,16 @@ class GPUBackend:
         return self.real(v)
 
     # -- stages --------------------------------------------------------------------
-    def neighbours(self, ps, h_search=None) -> None:
+    def neighbours(self, ps, h_search=None, grow=0.0) -> None:
         """Stage 'neighbours': sort all particles by cell (cells of size H / NSUB, or
         h_search / NSUB in adaptive mode, h_search >= every H_a) and build the
-        occupied-cell tables and their key ranges (see the module doc)."""
+        occupied-cell tables and their key ranges (see the module doc). ``grow`` > 0:
+        the next closure lets each H_a grow to at most min(grow H_a, h_search) (0: to
+        h_search), which bounds its neighbour list."""
         cp = self.cp
         self.grid = None  # free the old tables first
         self.h_search = self.H if h_search is None else float(h_search)
+        self.grow = float(grow or 0.0)
         x = self._dev(ps.x, cp.float64)
         n, dim = x.shape
         n_owned = ps.n_owned
@@ -414,6 +433,24 @@ class GPUBackend:
                      cstart, *nc3, ranges)
         self.grid = GPUGrid(self, order, scell, ranges, xmin, n, n_owned)
 
+    def _list_capacity(self, n) -> int:
+        """Entries per particle of the next neighbour lists (0: none): the longest
+        list of the last evaluation + 15 % (first: 2 n_ngb grow^d), a multiple of 32,
+        within list_mem of the device memory."""
+        if not self.lists or n == 0:
+            return 0
+        if self.list_cap is not None:
+            return int(self.list_cap)
+        if self.list_k is None:
+            g = max(self.grow, 1.0)
+            want = 2.0 * self.n_ngb * g ** self.dim
+        else:
+            want = 1.15 * self.list_max
+        total = self.cp.cuda.runtime.memGetInfo()[1]
+        k_mem = int(self.list_mem * total / (4 * n))
+        k = 32 * int(math.ceil(max(want, 32.0) / 32.0))
+        return min(k, k_mem // 32 * 32)
+
     def _gather_pos(self, ps):
         g, cp = self.grid, self.cp
         P = cp.empty((g.n, 4), self.real)
@@ -440,10 +477,20 @@ class GPUBackend:
         zeta = self._dev(ps.zeta, cp.float64)
         status = cp.zeros(n, cp.int8)
         iters = cp.zeros(n, cp.int32)
+        K = self._list_capacity(g.n)
+        Hs = H[g.order].astype(self.real)  # the sorted H before the closure (list radii)
+        lists = cp.empty(K * g.n if K else 1, cp.int32)
+        lcount = cp.empty(g.n if K else 1, cp.int32)
         self._launch("density", "density_adaptive", g.n, np.int64(g.n), np.int64(n), g.order,
                      kind, P, g.scell, g.ranges, self._r(self.sigma), self._r(self.eta_d),
                      self._r(cfg.h_tol), np.int32(cfg.h_iter_max), self._r(self.h_search),
-                     H, rho, zeta, status, iters)
+                     self._r(self.grow), Hs, lists, lcount, np.int32(K), H, rho, zeta,
+                     status, iters)
+        del Hs
+        g.lists, g.lcount, g.K = lists, lcount, K
+        if K:
+            self.list_max = int(lcount.max()) if g.n else 0
+            self.list_k = K
         for name, dev in (("rho", rho), ("H", H), ("zeta", zeta)):
             self._write_back(ps, name, dev, n)
         if self._on_host(ps):
@@ -504,17 +551,22 @@ class GPUBackend:
         av = (r(cfg.alpha), r(cfg.beta), r(cfg.eps), r(cfg.alpha_tc))
         # the walk's radius: H, or the search radius (>= every H_a) in adaptive mode
         Hw = r(self.h_search if self.adaptive else self.H)
+        if g.K:
+            lists = (g.lists, g.lcount, np.int32(g.K))
+        else:  # no lists: the kernels walk the grid and never read these
+            none = cp.zeros(1, cp.int32)
+            lists = (none, none, np.int32(0))
         if self.scheme_name == "KD":
             self._launch("rhs", "rhs_kd", g.n, *head, Hw, r(self.normf), *av, HZ,
-                         r(self.sigma), dv, de, vsig)
+                         r(self.sigma), *lists, dv, de, vsig)
             out = {"vsig": vsig}
         else:
             S = cp.empty(n)
             fallback = cp.zeros(n, cp.uint8)
             self._launch("rhs", "rhs_df", g.n, *head, Hw, r(self.normw), r(self.normf),
                          r(self.w0), *av, r(cfg.eps_df), r(cfg.s_floor), HZ, r(self.sigma),
-                         r(cfg.get("df_kd_jump", 0.0)), r(cfg.get("df_kd_s", 0.0)), fallback,
-                         dv, de, vsig, S)
+                         r(cfg.get("df_kd_jump", 0.0)), r(cfg.get("df_kd_s", 0.0)), *lists,
+                         fallback, dv, de, vsig, S)
             out = {"vsig": vsig, "S": S, "fallback": fallback}
         if host:
             ps.dv[:n] = dv[:n].get()

@@ -129,6 +129,36 @@ __device__ __forceinline__ real kernel_f_av(real q)
 KERNEL_F_H(kernel_f_h, kernel_f)
 KERNEL_F_H(kernel_f_h_base, kernel_f_base)
 KERNEL_F_H(kernel_f_h_av, kernel_f_av)
+
+// One support radius h with its reciprocal and sigma / h^(d+2), formed once (per
+// particle, or per pair for b) instead of in every kernel_f_h call: the same
+// operations in the same order, so the same values.
+struct Support {
+    real h, inv, nf;
+};
+
+__device__ __forceinline__ Support make_support(real h, real sigma)
+{
+    Support s;
+    s.h = h;
+    s.inv = R(1.0) / h;
+    real nf = sigma * s.inv * s.inv;
+    for (int k = 0; k < DIM; ++k)
+        nf *= s.inv;
+    s.nf = nf;
+    return s;
+}
+
+#define KERNEL_F_S(NAME, FN)                                                        \
+    __device__ __forceinline__ real NAME(real r, const Support& s)                  \
+    {                                                                               \
+        if (r >= s.h)                                                               \
+            return R(0.0);                                                          \
+        return FN(r * s.inv) * s.nf;                                                \
+    }
+KERNEL_F_S(kernel_f_s, kernel_f)
+KERNEL_F_S(kernel_f_s_base, kernel_f_base)
+KERNEL_F_S(kernel_f_s_av, kernel_f_av)
 #endif
 
 __device__ __forceinline__ real viscosity_pi(real vr, real r2, real H, real eps, real alpha,
@@ -253,6 +283,55 @@ __device__ __forceinline__ void for_each_neighbour(bool active, i64 t, const Vec
         }
     }
 #endif
+}
+
+// ---- per-particle neighbour lists (adaptive mode) -------------------------------------
+//
+// density_adaptive's first pass walks the grid's candidates and writes, for sorted
+// particle t, every candidate j with r < max(top_t, top_j) (top = the closure's bracket
+// top, the largest support radius a particle can take this evaluation) to
+// lists[k * n + t], k = 0, 1, ... in candidate order, and their number to lcount[t]
+// (-1: no list). Later closure passes and the rhs walk the list instead of the
+// candidates: the same pairs in the same order, so the same sums, for a fraction of
+// the candidates. A list longer than its capacity K is not used (lcount > K): that
+// particle walks the candidates as before.
+template <bool SELF, typename Body>
+__device__ __forceinline__ void for_each_listed(bool active, i64 t, const Vec4& pa,
+                                                const Vec4* __restrict__ P,
+                                                const int* __restrict__ lists, int cnt,
+                                                i64 n, real H2, Body body)
+{
+    if (!active)
+        return;
+    const int* l = lists + t;
+    for (int k = 0; k < cnt; ++k) {
+        const int j = l[(i64)k * n];
+        if (!SELF && j == t)
+            continue;
+        const Vec4 pb = P[j];
+        real dx0, dx1, dx2;
+        const real r2 = pair_r2(pa, pb, dx0, dx1, dx2);
+        if (SELF ? r2 < H2 : (r2 < H2 && r2 != R(0.0)))
+            body(j, pb, dx0, dx1, dx2, r2);
+    }
+}
+
+// The walk of sorted particle t: its list where it has a complete one (0 <= lcount[t]
+// <= K), else the grid's candidates. (The lists need NB_COMPACT = 0: the compact walk
+// votes across the warp.)
+template <bool SELF, typename Body>
+__device__ __forceinline__ void for_each_pair(bool active, i64 t, const Vec4& pa,
+                                              const Vec4* __restrict__ P,
+                                              const int2* __restrict__ rr,
+                                              const int* __restrict__ lists,
+                                              const int* __restrict__ lcount, int K, i64 n,
+                                              real H2, Body body)
+{
+    const int cnt = (active && K > 0) ? lcount[t] : -1;
+    if (cnt >= 0 && cnt <= K)
+        for_each_listed<SELF>(active, t, pa, P, lists, cnt, n, H2, body);
+    else
+        for_each_neighbour<SELF>(active, t, pa, P, rr, H2, body);
 }
 
 // ---- gathers: ParticleSet order (float64) -> sorted records (real) -------------------

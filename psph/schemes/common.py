@@ -131,7 +131,8 @@ H_NO_CONVERGENCE = 2
 
 @njit(parallel=True, cache=True)
 def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb, gcb,
-                     high_order, eta_d, tol, max_iter, h_search, H, rho, zeta, status, iters):
+                     high_order, eta_d, tol, max_iter, h_search, grow, H, rho, zeta, status,
+                     iters):
     """Adaptive support radius (h_mode = adaptive), density and grad-h factor of owned
     FLUID particles (FROZEN ones keep H, rho; zeta = 0).
 
@@ -141,8 +142,10 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
     (g = H^(d+2) sigma^-1 dW/dr / r), with a bisection safeguard inside the bracket
     [lo, hi] of the signs seen; starts from H[i] (last step's value); accepts the h
     whose sums were formed once the Newton step is below tol h. The bracket's top is
-    h_search, the radius the grid and halos cover: a root beyond it sets status
-    H_NEEDS_WIDER (the driver widens the search and repeats).
+    min(grow H_a, h_search) (grow <= 0: h_search, the radius the grid and halos
+    cover): a root beyond it sets status H_NEEDS_WIDER (the driver widens the search
+    and repeats). The per-particle top bounds every H_a this evaluation can give, so
+    the GPU backend's neighbour lists (r < max(top_a, top_b)) hold every pair.
 
     rho_a = sum m_b W_ab(H_a) with the run's kernel (high order or not), and the
     grad-h factor of the variational KD force (H_a depends on x through rho~_a):
@@ -158,9 +161,10 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
             zeta[i] = 0.0
             continue
         target = m[i] * eta_d
-        h = min(H[i], h_search)
+        top = min(grow * H[i], h_search) if grow > 0.0 else h_search
+        h = min(H[i], top)
         b_lo = 0.0
-        b_hi = h_search
+        b_hi = top
         hi_seen = False
         done = False
         sw = 0.0
@@ -206,13 +210,13 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
             if not (b_lo < hn < b_hi):
                 if hi_seen:
                     hn = 0.5 * (b_lo + b_hi)
-                elif h >= h_search:
-                    break  # F < 0 at the search radius: the root lies beyond
+                elif h >= top:
+                    break  # F < 0 at the bracket top: the root lies beyond
                 else:
-                    hn = h_search if hn >= b_hi else 0.5 * (b_lo + h)
+                    hn = top if hn >= b_hi else 0.5 * (b_lo + h)
             h = hn
         if not done:
-            status[i] = H_NEEDS_WIDER if (not hi_seen and h >= h_search) else H_NO_CONVERGENCE
+            status[i] = H_NEEDS_WIDER if (not hi_seen and h >= top) else H_NO_CONVERGENCE
         if not high_order:
             swh = sw
             th = dim * sw - tq

@@ -97,14 +97,20 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
                                             const int* __restrict__ scell,
                                             const int2* __restrict__ ranges, real sigma,
                                             real eta_d, real tol, int max_iter, real h_search,
-                                            double* __restrict__ Hp, double* __restrict__ rho,
+                                            real grow, const real* __restrict__ Hs,
+                                            int* __restrict__ lists, int* __restrict__ lcount,
+                                            int K, double* __restrict__ Hp,
+                                            double* __restrict__ rho,
                                             double* __restrict__ zeta,
                                             signed char* __restrict__ status,
                                             int* __restrict__ iters)
 {
     // psph.schemes.common.density_adaptive: the H_a closure with the base kernel
-    // (Newton, bisection safeguard, bracket top h_search), rho_a with the run's kernel
-    // and the grad-h factor zeta_a, for owned FLUID particles (FROZEN: zeta = 0).
+    // (Newton, bisection safeguard, bracket top min(grow H_a, h_search); grow <= 0:
+    // h_search), rho_a with the run's kernel and the grad-h factor zeta_a, for owned
+    // FLUID particles (FROZEN: zeta = 0).
+    // K > 0: the first pass also writes the particle's neighbour list (see common.cuh;
+    // Hs = the sorted H before this closure) and later passes walk it.
     // Every lane of a warp stays in the loop until all of its lanes are done.
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
@@ -113,11 +119,14 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     const Vec4 a = active ? P[t] : Vec4{};
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     const real target = a.w * eta_d;
-    real h = active ? pmin((real)Hp[i], h_search) : R(1.0);
-    real b_lo = R(0.0), b_hi = h_search;
+    const real H0 = active ? (real)Hp[i] : R(1.0);
+    const real top = grow > R(0.0) ? pmin(grow * H0, h_search) : h_search;
+    real h = pmin(H0, top);
+    real b_lo = R(0.0), b_hi = top;
     bool hi_seen = false, done = false, go = active;
     real sw = R(0.0), tq = R(0.0), swh = R(0.0), th = R(0.0);
     int it_count = 0;
+    int cnt = -1;  // list length (-1: none)
     for (int it = 0; it < max_iter; ++it) {
         if (!__any_sync(0xffffffffu, go))
             break;
@@ -130,20 +139,41 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
             swh = R(0.0);   // sum m w(q), run's kernel
             th = R(0.0);    // sum m (d w(q) + q^2 g(q)), run's kernel
         }
-        for_each_neighbour<true>(go, t, a, P, rr, h * h,
-            [&](int, const Vec4& b, real, real, real, real r2) {
-                const real q = psqrt(r2) * inv_h;
-                const real wb = kernel_w_base(q);
-                const real gb = kernel_f_base(q);
-                sw += b.w * wb;
-                tq -= b.w * q * q * gb;
+        const real h2 = h * h;
+        auto sums = [&](int, const Vec4& b, real, real, real, real r2) {
+            const real q = psqrt(r2) * inv_h;
+            const real wb = kernel_w_base(q);
+            const real gb = kernel_f_base(q);
+            sw += b.w * wb;
+            tq -= b.w * q * q * gb;
 #if HIGH_ORDER
-                const real wh = kernel_w(q);
-                const real gh = kernel_f(q);
-                swh += b.w * wh;
-                th += b.w * (R(DIM) * wh + q * q * gh);
+            const real wh = kernel_w(q);
+            const real gh = kernel_f(q);
+            swh += b.w * wh;
+            th += b.w * (R(DIM) * wh + q * q * gh);
 #endif
-            });
+        };
+        if (K > 0 && it == 0) {
+            // the first pass: every candidate within the search radius; the list gets
+            // those with r < max(top_a, top_b), the sums those with r < h
+            cnt = go ? 0 : -1;
+            for_each_neighbour<true>(go, t, a, P, rr, h_search * h_search,
+                [&](int j, const Vec4& b, real dx0, real dx1, real dx2, real r2) {
+                    const real tb = grow > R(0.0) ? pmin(grow * Hs[j], h_search) : h_search;
+                    const real tm = top > tb ? top : tb;
+                    if (r2 < tm * tm) {
+                        if (cnt < K)
+                            lists[(i64)cnt * n + t] = j;
+                        ++cnt;
+                    }
+                    if (r2 < h2)
+                        sums(j, b, dx0, dx1, dx2, r2);
+                });
+        } else if (cnt >= 0 && cnt <= K) {
+            for_each_listed<true>(go, t, a, P, lists, cnt, n, h2, sums);
+        } else {
+            for_each_neighbour<true>(go, t, a, P, rr, h2, sums);
+        }
         if (!go)
             continue;
         const real F = sigma * sw - target;
@@ -163,15 +193,17 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         if (!(b_lo < hn && hn < b_hi)) {
             if (hi_seen) {
                 hn = R(0.5) * (b_lo + b_hi);
-            } else if (h >= h_search) {
-                go = false;  // F < 0 at the search radius: the root lies beyond
+            } else if (h >= top) {
+                go = false;  // F < 0 at the bracket top: the root lies beyond
                 continue;
             } else {
-                hn = hn >= b_hi ? h_search : R(0.5) * (b_lo + h);
+                hn = hn >= b_hi ? top : R(0.5) * (b_lo + h);
             }
         }
         h = hn;
     }
+    if (K > 0 && t < n)
+        lcount[t] = cnt;
     if (!owned)
         return;
     if (!active) {
@@ -180,7 +212,7 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         iters[i] = 0;
         return;
     }
-    status[i] = done ? 0 : ((!hi_seen && h >= h_search) ? 1 : 2);
+    status[i] = done ? 0 : ((!hi_seen && h >= top) ? 1 : 2);
     iters[i] = it_count;
 #if !HIGH_ORDER
     swh = sw;

@@ -29,13 +29,17 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                                   real normf, real w0, real alpha, real beta, real eps,
                                   real alpha_tc, real eps_df, real s_floor,
                                   const Vec2* __restrict__ HZ, real sigma, real kd_jump,
-                                  real kd_s, unsigned char* __restrict__ fallback,
+                                  real kd_s, const int* __restrict__ lists,
+                                  const int* __restrict__ lcount, int K,
+                                  unsigned char* __restrict__ fallback,
                                   double* __restrict__ dv, double* __restrict__ de,
                                   double* __restrict__ vsig, double* __restrict__ S)
 {
     // Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
-    // ``normf`` = sigma / H^(d+2), ``w0`` = W(0). No early return: every lane of a warp
-    // takes part in the neighbour walk.
+    // ``normf`` = sigma / H^(d+2), ``w0`` = W(0). Adaptive: the neighbour lists of
+    // density_adaptive where complete (K > 0, see common.cuh). No early return: every
+    // lane of a warp takes part in the neighbour walk (the fallback's second walk:
+    // only the lanes that fall back).
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
     const bool owned = i < n_owned;
@@ -46,6 +50,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     const real H2 = H * H;
 #if ADAPTIVE
     const real Ha = owned ? HZ[t].x : R(1.0);
+    const Support sa = make_support(Ha, sigma);
     const real inv_Ha = R(1.0) / Ha;
     real normw_a = sigma;
     for (int k = 0; k < DIM; ++k)
@@ -59,10 +64,6 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     real Sa = ta.x - pa.w * w0;
 #endif
     int nnb = 0;         // neighbours in the DF sums (0: isolated)
-    real k0 = R(0.0);    // the KD form of the fallback (psph/schemes/df.py)
-    real k1 = R(0.0);
-    real k2 = R(0.0);
-    real kwork = R(0.0);
     real p_lo = ta.y, p_hi = ta.y;  // pressure range of the neighbourhood
     const real pa_rho2 = ta.w;
     real g0 = R(0.0);    // sum m_b (p_a - p_b) r_ab W / (rho_b r^2)
@@ -76,7 +77,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     real heat = R(0.0);
     real vmax = ta.z;
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
-    for_each_neighbour<false>(active, t, pa, P, rr, H2,
+    for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
         [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
 #if ADAPTIVE
             const real Hb = HZ[j].x;
@@ -105,23 +106,12 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                 div += pb.w * vr * wr;
                 msum += pb.w * wr * r2;
             }
-            if (kd_jump > R(0.0) || kd_s > R(0.0)) {
-                p_lo = tb.y < p_lo ? tb.y : p_lo;
-                p_hi = tb.y > p_hi ? tb.y : p_hi;
-#if ADAPTIVE
-                const real fk = R(0.5) * (kernel_f_h(r, Ha, sigma) + kernel_f_h(r, Hb, sigma));
-#else
-                const real fk = kernel_f(q) * normf;
-#endif
-                const real ck = pb.w * (pa_rho2 + tb.w) * fk;
-                k0 += ck * dx0;
-                k1 += ck * dx1;
-                k2 += ck * dx2;
-                kwork += pb.w * vr * fk;
-            }
+            p_lo = tb.y < p_lo ? tb.y : p_lo;
+            p_hi = tb.y > p_hi ? tb.y : p_hi;
 #if USE_AV || USE_AC
 #if ADAPTIVE
-            const real f = R(0.5) * (kernel_f_h_av(r, Ha, sigma) + kernel_f_h_av(r, Hb, sigma));
+            const Support sb = make_support(Hb, sigma);
+            const real f = R(0.5) * (kernel_f_s_av(r, sa) + kernel_f_s_av(r, sb));
 #else
             const real f = kernel_f_av(q) * normf;
 #endif
@@ -145,6 +135,40 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
             if (w > vmax)
                 vmax = w;
         });
+    const bool fall = nnb > 0 && ((kd_jump > R(0.0) && p_hi > kd_jump * p_lo)
+                                  || (kd_s > R(0.0) && Sa < kd_s * ta.x));
+    // a discontinuity or a deficient neighbourhood: the KD form (psph/schemes/df.py),
+    // from a second walk over the neighbours of the particles that fall back
+    real k0 = R(0.0);    // sum m_b (p_a/rho_a^2 + p_b/rho_b^2) grad W
+    real k1 = R(0.0);
+    real k2 = R(0.0);
+    real kwork = R(0.0); // sum m_b v_ab . grad W
+    for_each_pair<false>(active && fall, t, pa, P, rr, lists, lcount, K, n, H2,
+        [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
+#if ADAPTIVE
+            const real Hb = HZ[j].x;
+            const real hm = Ha > Hb ? Ha : Hb;
+            if (r2 >= hm * hm)
+                return;
+            const real r = psqrt(r2);
+            const Support sb = make_support(Hb, sigma);
+            const real fk = R(0.5) * (kernel_f_s(r, sa) + kernel_f_s(r, sb));
+#else
+            const real fk = kernel_f(psqrt(r2) * inv_Ha) * normf;
+#endif
+            const Vec4 vb = V[j];
+            const Vec4 tb = T[j];
+            real vr = dx0 * (va.x - vb.x);
+            if (DIM > 1)
+                vr += dx1 * (va.y - vb.y);
+            if (DIM > 2)
+                vr += dx2 * (va.z - vb.z);
+            const real ck = pb.w * (pa_rho2 + tb.w) * fk;
+            k0 += ck * dx0;
+            k1 += ck * dx1;
+            k2 += ck * dx2;
+            kwork += pb.w * vr * fk;
+        });
     if (!owned)
         return;
     if (!active) {  // FROZEN: S = rho - m W(0) only
@@ -156,9 +180,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
         return;
     }
     fallback[i] = 0;
-    if (nnb > 0 && ((kd_jump > R(0.0) && p_hi > kd_jump * p_lo)
-                    || (kd_s > R(0.0) && Sa < kd_s * ta.x))) {
-        // a discontinuity or a deficient neighbourhood: the KD form (psph/schemes/df.py)
+    if (fall) {
         fallback[i] = 1;
         dv[i * DIM] = (double)(-k0 + a0);
         if (DIM > 1)

@@ -22,13 +22,16 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const int2* __restrict__ ranges, real H, real normf,
                                   real alpha, real beta, real eps, real alpha_tc,
                                   const Vec2* __restrict__ HZ, real sigma,
+                                  const int* __restrict__ lists,
+                                  const int* __restrict__ lcount, int K,
                                   double* __restrict__ dv, double* __restrict__ de,
                                   double* __restrict__ vsig)
 {
     // Fill dv, de and the signal speed vsig of owned FLUID particles (0 for FROZEN).
     // ``normf`` = sigma / H^(d+2). With OWN_AV the AV and AC terms use the kernel
-    // gradient kernel_f_av (the positive base kernel CkO2). No early return: every lane of a warp takes part in
-    // the neighbour walk.
+    // gradient kernel_f_av (the positive base kernel CkO2). Adaptive: the neighbour
+    // lists of density_adaptive where complete (K > 0, see common.cuh). No early
+    // return: every lane of a warp takes part in the neighbour walk.
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
     const bool owned = i < n_owned;
@@ -49,9 +52,10 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     const Vec2 hza = active ? HZ[t] : Vec2{R(1.0), R(0.0)};
     const real Ha = hza.x;
     const real za = hza.y;
+    const Support sa = make_support(Ha, sigma);
 #endif
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
-    for_each_neighbour<false>(active, t, pa, P, rr, H2,
+    for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
         [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
 #if ADAPTIVE
             const Vec2 hzb = HZ[j];
@@ -70,11 +74,12 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
             const real r = psqrt(r2);
 #if ADAPTIVE
             const real rhobar = R(0.5) * (ta.x + tb.x);
-            const real fha = kernel_f_h(r, Ha, sigma);
-            const real fhb = kernel_f_h(r, Hb, sigma);
+            const Support sb = make_support(Hb, sigma);
+            const real fha = kernel_f_s(r, sa);
+            const real fhb = kernel_f_s(r, sb);
 #if HIGH_ORDER
-            const real fba = kernel_f_h_base(r, Ha, sigma);
-            const real fbb = kernel_f_h_base(r, Hb, sigma);
+            const real fba = kernel_f_s_base(r, sa);
+            const real fbb = kernel_f_s_base(r, sb);
 #else
             const real fba = fha;
             const real fbb = fhb;

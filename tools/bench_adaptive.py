@@ -1,0 +1,92 @@
+"""Throughput of the whole driver on the GPU: the gas sphere at N particles and about
+n_ngb neighbours, a few steps, for several variants (adaptive H with and without the
+GPU neighbour lists, KD and DF, and fixed H at the same neighbour number), one table.
+
+    python tools/bench_adaptive.py --n 16e6 --ngb 80 --t-end 0.04 [--variants ...]
+
+Each variant is one ``python -m psph.run sphere --backend gpu`` (its own process, the
+same command line but the --set options of the variant); the table reads each run's
+summary.json: steps, loop wall time (snapshots and set-up excluded), particle updates
+per second, and per step the device-synchronised stage times (tools/NOTES.md).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+#: name -> --set options (on top of the common ones)
+VARIANTS = {
+    "fixed-KD": {"h_mode": "fixed", "scheme": "KD"},
+    "adaptive-KD": {"scheme": "KD"},
+    "adaptive-KD-nolists": {"scheme": "KD", "gpu_lists": "false"},
+    "adaptive-DF": {"scheme": "DF"},
+    "adaptive-DF-nolists": {"scheme": "DF", "gpu_lists": "false"},
+}
+STAGES = ("neighbours", "density", "rhs", "halos", "halos_rho", "eos", "dt")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=float, default=16e6, help="particles (default 16e6)")
+    ap.add_argument("--ngb", type=float, default=80.0, help="n_ngb (default 80)")
+    ap.add_argument("--h-over-dx", type=float, default=2.7,
+                    help="fixed-H variants: H / dx (2.7: about 80 neighbours in the fcc lattice)")
+    ap.add_argument("--t-end", type=float, default=0.04)
+    ap.add_argument("--kernel", default="C4O4")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--out", default="/tmp/bench_adaptive")
+    ap.add_argument("--backend", default="gpu", help="gpu (default) or cpu (to try the tool)")
+    ap.add_argument("--json", help="write the rows here too")
+    a = ap.parse_args(argv)
+    rows = []
+    for name in a.variants:
+        opts = {"n_particles": str(int(a.n)), "kernel": a.kernel, "t_end": str(a.t_end),
+                "n_ngb": str(a.ngb), "h_over_dx": str(a.h_over_dx), "progress": "false",
+                **VARIANTS[name]}
+        out = Path(a.out) / name
+        cmd = [sys.executable, "-m", "psph.run", "sphere", "--backend", a.backend, "-o", str(out),
+               "--overwrite"]
+        for k, v in opts.items():
+            cmd += ["--set", f"{k}={v}"]
+        print("+", " ".join(cmd), flush=True)
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        summ = out / "summary.json"
+        if r.returncode != 0 or not summ.exists():
+            print(r.stdout[-2000:], r.stderr[-2000:])
+            rows.append({"variant": name, "failed": f"exit {r.returncode}"})
+            continue
+        s = json.loads(summ.read_text())
+        for f in out.glob("snap_*.h5"):
+            f.unlink()  # 16M-particle snapshots: GBs each
+        steps = max(int(s["steps"]), 1)
+        t = s.get("loop_timers_s") or {}
+        log = s.get("neighbour_log") or []
+        row = {"variant": name, "n": s["n_fluid"], "steps": s["steps"], "wall_s": s["wall_s"],
+               "updates_per_s": s["particle_updates_per_s"], "failed": s.get("failed"),
+               "ngb_mean": (sum(e["ngb_mean"] for e in log) / len(log)) if log else None,
+               "ms_per_step": {k: 1e3 * t[k] / steps for k in STAGES if k in t},
+               "step_ms": 1e3 * s["wall_s"] / steps}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    print(f"\n| variant | N | steps | ngb | updates/s | step ms | "
+          + " | ".join(STAGES) + " |")
+    print("|---|---|---|---|---|---|" + "---|" * len(STAGES))
+    for r in rows:
+        if "n" not in r:
+            print(f"| {r['variant']} | FAILED {r['failed']} |")
+            continue
+        ms = r["ms_per_step"]
+        ngb = f"{r['ngb_mean']:.1f}" if r["ngb_mean"] else "-"
+        print(f"| {r['variant']} | {r['n']} | {r['steps']} | {ngb} | {r['updates_per_s']:.3g} "
+              f"| {r['step_ms']:.1f} | " + " | ".join(f"{ms.get(k, 0):.1f}" for k in STAGES)
+              + " |" + (f" failed: {r['failed'][:60]}" if r.get("failed") else ""))
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
