@@ -147,6 +147,7 @@ class Simulation:
         self.ps = ps
         self.n_fluid = int(self.comm.allreduce(int((ps.kind[: ps.n_owned] == FLUID).sum())))
         self.n_total = int(self.comm.allreduce(ps.n_owned))
+        self.all_fluid = self.n_fluid == self.n_total  # no frozen particle on any rank
         if restart is None:
             with self.timers("setup"):
                 self.evaluate(migrate=True)
@@ -485,37 +486,45 @@ class Simulation:
             entry["after"] = before
         self.balance_log.append(entry)
 
+    def _fluid_add(self, arr, fl, inc) -> None:
+        """arr[fl] += inc[fl], the same values; without the boolean index when every
+        particle is fluid (on the GPU a mask index is a scan and a host sync)."""
+        if self.all_fluid:
+            arr += inc
+        else:
+            arr[fl] += inc[fl]
+
     def _leapfrog(self, dt):
         ps = self.ps
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
         x, v, e, a, de = ps.x[:n], ps.v[:n], ps.e[:n], ps.dv[:n], ps.de[:n]
         x += dt * v  # frozen particles drift with their constant velocity
-        x[fl] += 0.5 * dt * dt * a[fl]
-        v[fl] += dt * a[fl]
-        e[fl] += dt * de[fl]
+        self._fluid_add(x, fl, 0.5 * dt * dt * a)
+        self._fluid_add(v, fl, dt * a)
+        self._fluid_add(e, fl, dt * de)
         a_old, de_old = self.evaluate(migrate=True)
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
-        ps.v[:n][fl] += 0.5 * dt * (ps.dv[:n][fl] - a_old[fl])
-        ps.e[:n][fl] += 0.5 * dt * (ps.de[:n][fl] - de_old[fl])
+        self._fluid_add(ps.v[:n], fl, 0.5 * dt * (ps.dv[:n] - a_old))
+        self._fluid_add(ps.e[:n], fl, 0.5 * dt * (ps.de[:n] - de_old))
 
     def _rk2(self, dt):
         ps = self.ps
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
         ps.x[:n] += dt * ps.v[:n]  # y1 = y0 + dt f(y0)
-        ps.v[:n][fl] += dt * ps.dv[:n][fl]
-        ps.e[:n][fl] += dt * ps.de[:n][fl]
+        self._fluid_add(ps.v[:n], fl, dt * ps.dv[:n])
+        self._fluid_add(ps.e[:n], fl, dt * ps.de[:n])
         # f(y1), after migration: a particle that drifted past a cut is evaluated by
         # its new rank with all its neighbours; f(y0) travels with it in dv, de
         a0, de0 = self.evaluate(migrate=True)
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
         # y = y1 + dt/2 (f(y1) - f(y0)); x: v1 - v0 = dt a0
-        ps.x[:n][fl] += 0.5 * dt * dt * a0[fl]
-        ps.v[:n][fl] += 0.5 * dt * (ps.dv[:n][fl] - a0[fl])
-        ps.e[:n][fl] += 0.5 * dt * (ps.de[:n][fl] - de0[fl])
+        self._fluid_add(ps.x[:n], fl, 0.5 * dt * dt * a0)
+        self._fluid_add(ps.v[:n], fl, 0.5 * dt * (ps.dv[:n] - a0))
+        self._fluid_add(ps.e[:n], fl, 0.5 * dt * (ps.de[:n] - de0))
         self.evaluate(migrate=True)
 
     # -- diagnostics ----------------------------------------------------------------
