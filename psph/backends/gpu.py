@@ -22,6 +22,13 @@ vacuum or a particle far astray costs nothing. The pair kernels run one thread p
 SORTED particle, so the lanes of a warp read neighbouring cells (coherent, cached
 loads), and write their results to the particle's own ParticleSet index.
 
+Adaptive H: the grid's cells follow the search radius (h_grow x the largest H_a), so
+a particle of small H_a has many more candidates than neighbours. The closure's first
+pass therefore writes each particle's neighbour list (every candidate with r <
+max(top_a, top_b), top = the closure's bracket top min(h_grow H_a, width), which bounds
+the H_a it can reach) and its later passes and the rhs walk the list: the same pairs in
+the same order (common.cuh), so the same sums as the grid walk.
+
 Arrays: every method accepts a ParticleSet whose arrays are numpy (copied to the
 device, computed, results copied back into the numpy arrays: the tests against the CPU
 do this) or cupy (everything stays on the device; no host copy but a few scalars per
