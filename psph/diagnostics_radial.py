@@ -9,6 +9,8 @@ particles are split between ranks (beyond rounding).
 
 Pieces:
     fcc_lattice(dx, r_lo, r_hi)   face-centred cubic points with r_lo <= r < r_hi
+    fcc_planes / fcc_slab         the same points plane by plane in x: counts per plane
+                                  (for slab cuts) and the points of one slab only
     radial(x, v)                  r = |x|, v_r = v . x / r (0 at r = 0)
     direction_bins(x, ...)        equal-area direction cells (bands in cos theta x phi)
     binned_terms / finish_binned  weighted mean and spread of fields per bin
@@ -35,6 +37,63 @@ def fcc_lattice(dx: float, r_lo: float, r_hi: float) -> np.ndarray:
     keep = (r >= r_lo) & (r < r_hi)
     x, r = x[keep], r[keep]
     return np.ascontiguousarray(x[np.argsort(r, kind="stable")])
+
+
+def _fcc_plane(a: float, n: int, k: int):
+    """Points of lattice plane k (x = k a / 2) of the fcc lattice of cell side a, cells
+    -n..n in y and z, in a fixed order (y cell, z cell, basis point)."""
+    i = np.arange(-n, n + 1, dtype=float)
+    jy, jz = (g.ravel() for g in np.meshgrid(i, i, indexing="ij"))
+    # the two basis points in this plane: (0,0), (.5,.5) for even k, (.5,0), (0,.5) odd
+    off = ((0.0, 0.0), (0.5, 0.5)) if k % 2 == 0 else ((0.5, 0.0), (0.0, 0.5))
+    y = np.stack([(jy + oy) * a for oy, _ in off], axis=1).ravel()
+    z = np.stack([(jz + oz) * a for _, oz in off], axis=1).ravel()
+    x = np.full(len(y), k * (0.5 * a))
+    return x, y, z
+
+
+def _fcc_size(dx, r_hi):
+    a = 4.0 ** (1.0 / 3.0) * dx
+    return a, int(np.ceil(r_hi / a)) + 1
+
+
+def fcc_planes(dx: float, r_lo: float, r_hi: float):
+    """The points of :func:`fcc_slab` plane by plane: (x of each lattice plane, number
+    of points with r_lo <= r < r_hi in it, their sum of r^2). O(N^(2/3)) memory: what a
+    rank needs to place slab cuts before any rank builds its particles."""
+    a, n = _fcc_size(dx, r_hi)
+    ks = np.arange(-2 * n, 2 * n + 2)
+    xs, counts, r2s = [], [], []
+    for k in ks:
+        x, y, z = _fcc_plane(a, n, int(k))
+        r2 = x * x + y * y + z * z
+        keep = (r2 >= r_lo * r_lo) & (r2 < r_hi * r_hi)
+        xs.append(x[0])
+        counts.append(int(keep.sum()))
+        r2s.append(float(r2[keep].sum()))
+    return np.array(xs), np.array(counts, dtype=np.int64), np.array(r2s)
+
+
+def fcc_slab(dx: float, r_lo: float, r_hi: float, x_lo=-np.inf, x_hi=np.inf):
+    """The points of :func:`fcc_lattice` (same set) whose x lies in [x_lo, x_hi), in
+    plane-major order (planes by ascending x, a fixed order inside each), and the
+    index of the first one in that order over the whole set: the points of adjacent
+    slabs concatenate to the points of their union, so a point's index is the same
+    however the set is cut. Memory O(points in the slab)."""
+    a, n = _fcc_size(dx, r_hi)
+    out, first = [], 0
+    for k in range(-2 * n, 2 * n + 2):
+        x, y, z = _fcc_plane(a, n, k)
+        r2 = x * x + y * y + z * z
+        keep = (r2 >= r_lo * r_lo) & (r2 < r_hi * r_hi)
+        if x[0] < x_lo:
+            first += int(keep.sum())
+            continue
+        if x[0] >= x_hi:
+            break
+        out.append(np.stack([x[keep], y[keep], z[keep]], axis=1))
+    pts = np.concatenate(out) if out else np.zeros((0, 3))
+    return np.ascontiguousarray(pts), first
 
 
 def radial(x: np.ndarray, v: np.ndarray):

@@ -133,13 +133,8 @@ class Simulation:
         self.output_log = []
         self.stop_signal = None
         if restart is None:
-            ps = scene.initial_particles()
+            ps = self._initial_particles()
             self._initial_H(ps)
-            self.domain.wrap(ps)
-            if self.comm.size > 1:  # every rank holds the same initial set: same cuts
-                self._set_cuts(weighted_cuts(ps.x[:, 0], np.ones(ps.n), self.comm.size))
-            keep = np.flatnonzero(self.domain.rank_of(ps.x[:, 0]) == self.comm.rank)
-            ps.take_owned(keep)
         else:
             ps = self._load(restart)
         if getattr(self.backend, "xp", np) is not np:
@@ -152,6 +147,28 @@ class Simulation:
             with self.timers("setup"):
                 self.evaluate(migrate=True)
             self.totals0 = self.totals()
+
+    def _initial_particles(self):
+        """This rank's initial particles. A scene with initial_x_weights (lattice
+        planes and their counts) gives the cuts first and then builds this rank's slab
+        alone (start-up memory O(N / ranks)); otherwise every rank builds the whole set
+        (same cuts everywhere) and keeps its slab."""
+        scene, size, rank = self.scene, self.comm.size, self.comm.rank
+        xw = scene.initial_x_weights() if size > 1 else None
+        if xw is not None:
+            self._set_cuts(weighted_cuts(np.asarray(xw[0]), np.asarray(xw[1]), size))
+            cuts = self.domain.cuts
+            ps = scene.initial_particles(x_range=(float(cuts[rank]), float(cuts[rank + 1])))
+            self.domain.wrap(ps)
+        else:
+            ps = scene.initial_particles()
+            self.domain.wrap(ps)
+            if size > 1:  # every rank holds the same initial set: same cuts
+                self._set_cuts(weighted_cuts(ps.x[:, 0], np.ones(ps.n), size))
+        keep = np.flatnonzero(self.domain.rank_of(ps.x[:, 0]) == rank)
+        if len(keep) != ps.n:
+            ps.take_owned(keep)
+        return ps
 
     def _pick_device(self):
         """GPU ranks use device (node-local rank mod device count). Halo buffers go

@@ -215,3 +215,40 @@ def test_signal_on_one_rank_checkpoints_all(comm, tmp_path_factory):
     snap = read_snapshot(base / "snap_restart.h5")
     assert snap["attrs"]["reason"] == "signal" and snap["attrs"]["step"] == 3
     assert len(snap["id"]) == sim.n_total
+
+
+def test_initial_particles_memory_per_rank(comm):
+    """Distributed initial conditions: each rank builds only its slab of the sphere,
+    so the start-up allocations per rank (tracemalloc peak while building the initial
+    particles) are within 1.3x of 1/size of one process building them all; a scene
+    without initial_x_weights builds everything on every rank (the old way, measured
+    here as the control: far above that bound)."""
+    import tracemalloc
+    from psph.config import resolve
+    from psph.driver import Simulation
+    from psph.parallel.comm import SerialComm
+    from psph.parallel.domain import Domain
+    from psph.scenes import get_scene
+
+    cls = get_scene("sphere")
+
+    def peak(c, distributed=True):
+        scene = cls(resolve(cls, {}, {"n_particles": "200000", "progress": "false"}))
+        if not distributed:
+            scene.initial_x_weights = lambda: None
+        sim = Simulation.__new__(Simulation)  # only the start-up pieces it needs
+        sim.scene, sim.comm = scene, c
+        lo, hi, periodic = scene.box()
+        sim.domain = Domain(c, 3, lo, hi, periodic, scene.cfg.H)
+        tracemalloc.start()
+        ps = sim._initial_particles()
+        p = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return p, ps
+
+    one, whole = peak(SerialComm())
+    mine, ps = peak(comm)
+    old, _ = peak(comm, distributed=False)
+    assert comm.allreduce(ps.n_owned) == whole.n_owned
+    assert mine <= 1.3 * one / comm.size, (mine, one, comm.size)
+    assert old > 0.9 * one  # the control: every rank held the whole set

@@ -286,3 +286,38 @@ def test_metrics_on_two_ranks_match_one(name, sets):
     for key in ("rho", "count"):
         np.testing.assert_allclose(np.array(par["profiles"][key], float),
                                    np.array(ser["profiles"][key], float), rtol=1e-9)
+
+
+def test_fcc_slabs_concatenate_to_the_ball_with_global_ids():
+    """Slab by slab (cuts between lattice planes, as the driver places them), the
+    points and their indices are those of the whole set; the plane table counts them."""
+    from psph.diagnostics_radial import fcc_planes, fcc_slab
+    from psph.parallel.balance import weighted_cuts
+
+    dx = 0.11
+    full, first = fcc_slab(dx, 0.0, 1.0)
+    assert first == 0
+    ref = {tuple(p) for p in np.round(fcc_lattice(dx, 0.0, 1.0) / dx, 6)}
+    assert {tuple(p) for p in np.round(full / dx, 6)} == ref and len(full) == len(ref)
+    xs, counts, r2s = fcc_planes(dx, 0.0, 1.0)
+    assert counts.sum() == len(full)
+    assert np.isclose(r2s.sum(), (full ** 2).sum(), rtol=1e-12)
+    cuts = weighted_cuts(xs, counts.astype(float), 3)
+    parts = [fcc_slab(dx, 0.0, 1.0, cuts[r], cuts[r + 1]) for r in range(3)]
+    for r, (pts, f0) in enumerate(parts):
+        assert len(pts) > 0.2 * len(full)  # balanced
+        assert np.all((pts[:, 0] >= cuts[r]) & (pts[:, 0] < cuts[r + 1]))
+        assert np.array_equal(pts, full[f0:f0 + len(pts)])  # same points, same ids
+    assert sum(len(p) for p, _ in parts) == len(full)
+
+
+def test_sphere_builds_one_slab_with_global_ids():
+    """Sphere.initial_particles(x_range): only that slab's particles, ids as in the
+    whole set; <r^2> (R_sph0) of the whole ball either way."""
+    scene = make("sphere", n_particles=3000)
+    whole = scene.initial_particles()
+    r0 = scene._R_sph0
+    part = scene.initial_particles(x_range=(0.1, 0.5))
+    assert scene._R_sph0 == r0
+    sel = (whole.x[:, 0] >= 0.1) & (whole.x[:, 0] < 0.5)
+    assert np.array_equal(part.id, whole.id[sel]) and np.array_equal(part.x, whole.x[sel])

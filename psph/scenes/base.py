@@ -76,8 +76,20 @@ class Scene:
     def initial_particles(self):
         """A ParticleSet of all particles (every rank calls this and keeps its slab).
         Frozen particles carry their final rho, p, e, v; fluid particles carry m, x, v,
-        e (rho and p follow from the density summation and the EOS)."""
+        e (rho and p follow from the density summation and the EOS).
+
+        A scene that can build one slab alone also defines :meth:`initial_x_weights`
+        and accepts ``initial_particles(x_range=(lo, hi))``: the particles with lo <= x
+        < hi only, with their global ids (then each rank builds its own slab: start-up
+        memory per rank O(N / ranks))."""
         raise NotImplementedError
+
+    def initial_x_weights(self):
+        """(x, weight) arrays whose weighted quantiles are those of the initial
+        particles' x (e.g. lattice planes and their counts), so that the slab cuts can
+        be placed before any particle exists; None (the default) if the scene builds
+        all particles on every rank."""
+        return None
 
     # reference and errors --------------------------------------------------------
     def metric_terms(self, ps, t) -> dict:

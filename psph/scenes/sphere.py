@@ -65,7 +65,7 @@ Run: ``python -m psph.run sphere --set scheme=KD --set kernel=C4O2`` (n_particle
 import numpy as np
 
 from ..config import ConfigError, Param, positive
-from ..diagnostics_radial import (bin_index, binned_terms, direction_bins, fcc_lattice,
+from ..diagnostics_radial import (bin_index, binned_terms, direction_bins, fcc_planes, fcc_slab,
                                   finish_binned, listify, radial)
 from ..exact.gasball import GasBall
 from ..particles import ParticleSet
@@ -101,6 +101,7 @@ class Sphere(Scene):
         c = self.cfg
         self.exact = GasBall(R0=c.R0, rho0=c.rho0, p0=c.p0, gamma=c.gamma)
         self._R_sph0 = None   # of the initial lattice, set by initial_particles
+        self._plane_table = None  # fcc_planes of the ball (slab cuts, <r^2>)
 
     # config -------------------------------------------------------------------------
     @classmethod
@@ -128,16 +129,30 @@ class Sphere(Scene):
     def box(self):
         return np.full(3, -np.inf), np.full(3, np.inf), (False, False, False)
 
-    def initial_particles(self):
+    def _planes(self):
+        if self._plane_table is None:
+            self._plane_table = fcc_planes(self.spacing(self.cfg), 0.0, self.cfg.R0)
+        return self._plane_table
+
+    def initial_x_weights(self):
+        xs, counts, _ = self._planes()
+        return xs, counts.astype(np.float64)
+
+    def initial_particles(self, x_range=None):
+        """The fcc ball, plane by plane in x (psph.diagnostics_radial.fcc_slab); with
+        ``x_range`` only the planes of that slab, ids global."""
         c = self.cfg
         dx = self.spacing(c)
-        x = fcc_lattice(dx, 0.0, c.R0)
+        lo, hi = x_range if x_range is not None else (-np.inf, np.inf)
+        x, first = fcc_slab(dx, 0.0, c.R0, lo, hi)
         n = len(x)
         r2 = (x * x).sum(axis=1)
         e = c.p0 * (1.0 - r2 / c.R0 ** 2) / ((c.gamma - 1.0) * c.rho0)
         m = np.full(n, c.rho0 * dx ** 3)
-        self._R_sph0 = float(np.sqrt(5.0 / 3.0 * r2.mean()))
-        return ParticleSet(3, x=x, m=m, e=e, rho=np.full(n, c.rho0))
+        _, counts, r2s = self._planes()  # the whole ball's <r^2>, not the slab's
+        self._R_sph0 = float(np.sqrt(5.0 / 3.0 * r2s.sum() / counts.sum()))
+        return ParticleSet(3, x=x, m=m, e=e, rho=np.full(n, c.rho0),
+                           id=first + np.arange(n, dtype=np.int64))
 
     # reference -------------------------------------------------------------------------
     def reference(self, x, t):
