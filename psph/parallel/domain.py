@@ -11,7 +11,8 @@ Contracts (ps is a :class:`psph.particles.ParticleSet`):
             the rank of its slab; ids, fields, dv, de travel with it; no halos.
 ``exchange_halos(ps, width=H)``
     before: no halos; owned particles inside this rank's slab.
-    after:  ``[n_owned, n)`` holds a copy, with all fields, of every particle (own or
+    after:  ``[n_owned, n)`` holds a copy (the fields HALO_FIELDS that the pair loops
+            read; dv and de are 0 there) of every particle (own or
             other ranks', periodic images included) within ``width`` of this rank's
             slab (H, or the adaptive search radius: at least every H_a near the cut),
             positions shifted by the box length where it came across a periodic face.
@@ -23,12 +24,46 @@ Contracts (ps is a :class:`psph.particles.ParticleSet`):
 
 Periodic y and z are handled without communication (the slabs span them): each rank
 images its owned and x-halo particles across those faces itself.
+
+Messages: every exchange (migration, halos, halo update) packs the fields it sends into
+one float64 buffer per destination rank (ids and kinds are exact in float64), so one
+alltoallv carries them all, instead of one per field.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ..particles import FIELDS, array_module, to_host
+
+#: the fields a halo copy carries: what the pair loops read of a neighbour
+HALO_FIELDS = ("x", "v", "m", "e", "rho", "p", "c", "id", "kind", "H", "zeta")
+
+
+def _width(arr) -> int:
+    return arr.shape[1] if arr.ndim == 2 else 1
+
+
+def pack(arrays, names, idx):
+    """Rows ``idx`` of the named arrays side by side in one float64 (k, columns)
+    array (a vector field takes dim columns)."""
+    xp = array_module(arrays[names[0]])
+    k = len(idx)
+    cols = [arrays[n][idx].reshape(k, _width(arrays[n])).astype(np.float64, copy=False)
+            for n in names]
+    return xp.concatenate(cols, axis=1)
+
+
+def unpack(buf, names, like):
+    """The named arrays of a packed buffer, each with the dtype and trailing shape of
+    ``like[name]``."""
+    out, c = {}, 0
+    for n in names:
+        ref = like[n]
+        w = _width(ref)
+        col = buf[:, c:c + w]
+        out[n] = (col if ref.ndim == 2 else col[:, 0]).astype(ref.dtype)
+        c += w
+    return out
 
 
 class Domain:
@@ -112,12 +147,10 @@ class Domain:
         order = xp.argsort(leaving_dest, kind="stable") if xp is np else xp.argsort(leaving_dest)
         counts = to_host(xp.bincount(leaving_dest, minlength=self.comm.size))
         bounds = np.concatenate([[0], np.cumsum(counts)])
-        received = {}
-        for name, arr in gone.items():
-            arr = arr[order]
-            parts = [arr[bounds[r]:bounds[r + 1]] for r in range(self.comm.size)]
-            received[name] = xp.concatenate(self._alltoallv(parts))
-        ps.add_owned(received)
+        names = tuple(FIELDS)
+        buf = pack(gone, names, order)
+        parts = [buf[bounds[r]:bounds[r + 1]] for r in range(self.comm.size)]
+        ps.add_owned(unpack(xp.concatenate(self._alltoallv(parts)), names, gone))
         return int(len(leaving_dest))
 
     # -- halos -------------------------------------------------------------------
@@ -166,15 +199,16 @@ class Domain:
         send_idx = [xp.concatenate(p) if p else xp.zeros(0, np.int64) for p in idx_parts]
         send_shift = [xp.concatenate([xp.full(len(i), s) for i, s in zip(p, sh)])
                       if p else xp.zeros(0) for p, sh in zip(idx_parts, shift_parts)]
-        halo = {}
+        arrays = {name: getattr(ps, name) for name in FIELDS}
+        parts = [pack(arrays, HALO_FIELDS, i) for i in send_idx]
+        for buf, s in zip(parts, send_shift):
+            buf[:, 0] += s  # x comes first: its column 0 is x
+        got = xp.concatenate(self._alltoallv(parts))
+        halo = unpack(got, HALO_FIELDS, arrays)
         for name in FIELDS:
-            arr = getattr(ps, name)
-            parts = [arr[i] for i in send_idx]
-            if name == "x":
-                parts = [a.copy() for a in parts]
-                for a, s in zip(parts, send_shift):
-                    a[:, 0] += s
-            halo[name] = xp.concatenate(self._alltoallv(parts))
+            if name not in halo:
+                a = arrays[name]
+                halo[name] = xp.zeros((len(got),) + a.shape[1:], a.dtype)
         ps.append_halos(halo)
         n_recv = ps.n - ps.n_owned
         images = self._periodic_images(ps)
@@ -207,11 +241,15 @@ class Domain:
             return
         send_idx, n_recv, images = self._plan
         n0 = ps.n_owned
-        for name in fields:
-            arr = getattr(ps, name)
-            parts = [arr[i] for i in send_idx]
-            recv = ps.xp.concatenate(self._alltoallv(parts))
-            arr[n0: n0 + n_recv] = recv
+        names = tuple(fields)
+        if not names:
+            return
+        arrays = {name: getattr(ps, name) for name in names}
+        got = ps.xp.concatenate(self._alltoallv([pack(arrays, names, i) for i in send_idx]))
+        recv = unpack(got, names, arrays)
+        for name in names:
+            arr = arrays[name]
+            arr[n0: n0 + n_recv] = recv[name]
             pos = n0 + n_recv
             for src, _, _ in images:
                 arr[pos: pos + len(src)] = arr[src]
