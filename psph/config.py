@@ -148,9 +148,9 @@ RUN_PARAMS = (
           str, choices=("float64", "float32")),
     Param("gpu_nsub", 2, "GPU grid cells per H (2: fewer candidates; 1: the CPU grid, same sums)",
           int, choices=(1, 2)),
-    Param("gpu_lists", True, "GPU, h_mode = adaptive: per-particle neighbour lists from the "
+    Param("gpu_lists", False, "GPU, h_mode = adaptive: per-particle neighbour lists from the "
           "closure's first pass, walked by its later passes and the rhs (same sums as the "
-          "grid walk, fewer candidates)", bool),
+          "grid walk, fewer candidates; not yet run on a device: off by default)", bool),
     Param("progress", True, "show a progress bar on a terminal", bool),
 )
 

@@ -433,7 +433,8 @@ def test_adaptive_lists_grow_match_numba(dim, scheme):
     within their capacity); GPU equals numba to rounding, and bit for bit with nsub = 1
     and fmad off."""
     for i, kernel in enumerate(("C2O2", "C4O4", "C6O6")):
-        err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i, grow=1.7)
+        err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i, grow=1.7,
+                                 lists=True)
         REPORT[f"adaptive lists grow {dim}D {scheme} {kernel}"] = err
         g = LAST_GRID["gpu"]
         assert g.K > 0
@@ -442,7 +443,7 @@ def test_adaptive_lists_grow_match_numba(dim, scheme):
         bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
         assert not bad, (kernel, bad)
         err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i, grow=1.7,
-                                 nsub=1, fmad=False)
+                                 nsub=1, fmad=False, lists=True)
         assert max(err.values()) == 0.0, (kernel, err)
 
 
@@ -456,7 +457,7 @@ def test_adaptive_lists_equal_grid_walk(dim, scheme, cap):
     particles walk the grid) is bit-identical to GPU without lists."""
     for grow in (0.0, 1.7):
         err = _run_both_adaptive(dim, "C4O4", scheme, seed=950 + dim, grow=grow,
-                                 cpu_opts={"lists": False}, list_cap=cap)
+                                 cpu_opts={"lists": False}, lists=True, list_cap=cap)
         g = LAST_GRID["gpu"]
         assert g.K == (cap or g.K) and g.K > 0
         assert max(err.values()) == 0.0, (grow, err)

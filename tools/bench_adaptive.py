@@ -20,10 +20,10 @@ from pathlib import Path
 #: name -> --set options (on top of the common ones)
 VARIANTS = {
     "fixed-KD": {"h_mode": "fixed", "scheme": "KD"},
-    "adaptive-KD": {"scheme": "KD"},
-    "adaptive-KD-nolists": {"scheme": "KD", "gpu_lists": "false"},
-    "adaptive-DF": {"scheme": "DF"},
-    "adaptive-DF-nolists": {"scheme": "DF", "gpu_lists": "false"},
+    "adaptive-KD": {"scheme": "KD", "gpu_lists": "false"},
+    "adaptive-KD-lists": {"scheme": "KD", "gpu_lists": "true"},
+    "adaptive-DF": {"scheme": "DF", "gpu_lists": "false"},
+    "adaptive-DF-lists": {"scheme": "DF", "gpu_lists": "true"},
 }
 STAGES = ("neighbours", "density", "rhs", "halos", "halos_rho", "eos", "dt")
 

@@ -9,7 +9,7 @@ set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-/tmp/nbcache}
 OUT=${OUT:-/tmp/gpu_quick}; mkdir -p "$OUT"
 PY=${PY:-python3}
-VARIANTS=${VARIANTS:-adaptive-KD adaptive-KD-nolists fixed-KD adaptive-DF}
+VARIANTS=${VARIANTS:-adaptive-KD-lists adaptive-KD fixed-KD adaptive-DF-lists}
 nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm --format=csv,noheader
 echo "== unit"
 timeout ${T_UNIT:-240} $PY -m pytest -q -p no:cacheprovider -x tests/test_gpu.py > "$OUT/unit.log" 2>&1

@@ -292,8 +292,8 @@ class GPUBackend:
                16 at the compiler's 117, small spills, rhs 18% faster on an H100;
                None: the compiler's choice).
     ``lists``  adaptive mode: per-particle neighbour lists written by the closure's
-               first pass and walked by its later passes and the rhs (default True;
-               ``cfg.gpu_lists`` if declared; off with ``compact``). Their capacity
+               first pass and walked by its later passes and the rhs (default
+               ``cfg.gpu_lists``, False: not yet run on a device; off with ``compact``). Their capacity
                follows the longest list of the last evaluation (+15 %), within
                ``list_mem`` (default 0.3) of the device memory; a longer list is not
                used (that particle walks the grid's candidates): same sums either way.
@@ -329,7 +329,7 @@ class GPUBackend:
             self.eta_d = eta_d(cfg, d)
             self.n_ngb = NGB_VOLUME[d] * self.eta_d
         if lists is None:
-            lists = getattr(cfg, "gpu_lists", True)
+            lists = cfg.get("gpu_lists", False)
         self.lists = bool(lists) and self.adaptive and not compact
         self.list_mem = float(list_mem)
         self.list_cap = list_cap  # a fixed capacity (tests); None: adaptive
