@@ -311,13 +311,20 @@ def test_fcc_slabs_concatenate_to_the_ball_with_global_ids():
     assert sum(len(p) for p, _ in parts) == len(full)
 
 
-def test_sphere_builds_one_slab_with_global_ids():
-    """Sphere.initial_particles(x_range): only that slab's particles, ids as in the
-    whole set; <r^2> (R_sph0) of the whole ball either way."""
-    scene = make("sphere", n_particles=3000)
+@pytest.mark.parametrize("name, sets", [("sphere", {"n_particles": 3000}),
+                                         ("sod_spherical", {"n_sph": 10})])
+def test_scene_builds_one_slab_with_global_ids(name, sets):
+    """initial_particles(x_range): only that slab's particles, with the ids and every
+    field they have in the whole set (the sphere's <r^2>, R_sph0, of the whole ball);
+    the x weights count every particle."""
+    scene = make(name, **sets)
     whole = scene.initial_particles()
-    r0 = scene._R_sph0
+    r0 = getattr(scene, "_R_sph0", None)
+    xs, w = scene.initial_x_weights()
+    assert w.sum() == whole.n
     part = scene.initial_particles(x_range=(0.1, 0.5))
-    assert scene._R_sph0 == r0
+    assert getattr(scene, "_R_sph0", None) == r0
     sel = (whole.x[:, 0] >= 0.1) & (whole.x[:, 0] < 0.5)
-    assert np.array_equal(part.id, whole.id[sel]) and np.array_equal(part.x, whole.x[sel])
+    assert 0 < part.n < whole.n
+    for f in ("id", "x", "m", "e", "rho", "kind"):
+        assert np.array_equal(getattr(part, f), getattr(whole, f)[sel]), f

@@ -63,7 +63,8 @@ L1_rho_per_vol = 0.020). Plot: ``python tools/plot_radial.py out/sod_spherical/s
 import numpy as np
 
 from ..config import ConfigError, Param, positive
-from ..diagnostics_radial import bin_index, binned_terms, fcc_lattice, finish_binned, listify, radial
+from ..diagnostics_radial import (bin_index, binned_terms, fcc_lattice, fcc_planes, fcc_slab,
+                                  finish_binned, listify, radial)
 from ..kernels import get_kernel
 from ..particles import FLUID, FROZEN, ParticleSet
 from .base import Scene, finish_l1, l1_terms, register
@@ -97,6 +98,7 @@ class SodSpherical(Scene):
     def __init__(self, cfg):
         super().__init__(cfg)
         self._ref_cache = None
+        self._plane_tables = None  # fcc_planes of the two lattices (slab cuts)
 
     # config -------------------------------------------------------------------------
     @classmethod
@@ -157,12 +159,34 @@ class SodSpherical(Scene):
         m = c.rho_in * self.spacings[0] ** 3
         return float(m * kern.w(r, c.H).sum())
 
-    def initial_particles(self):
+    def _lattices(self):
+        """(dx, r_lo, r_hi) of the inner and the outer fcc lattice."""
+        c = self.cfg
+        dx_in, dx_out = self.spacings
+        return (dx_in, 0.0, c.r0), (dx_out, c.r0, c.r_fluid + c.buffer * c.H)
+
+    def _planes(self):
+        if self._plane_tables is None:
+            self._plane_tables = [fcc_planes(*lat) for lat in self._lattices()]
+        return self._plane_tables
+
+    def initial_x_weights(self):
+        (x_in, n_in, _), (x_out, n_out, _) = self._planes()
+        return np.concatenate([x_in, x_out]), np.concatenate([n_in, n_out]).astype(np.float64)
+
+    def initial_particles(self, x_range=None):
+        """Both lattices plane by plane in x (fcc_slab); with ``x_range`` only that slab
+        of each, ids global (inner lattice first)."""
         c = self.cfg
         dx_in, dx_out = self.spacings
         m = c.rho_in * dx_in ** 3
-        x_in = fcc_lattice(dx_in, 0.0, c.r0)
-        x_out = fcc_lattice(dx_out, c.r0, c.r_fluid + c.buffer * c.H)
+        lo, hi = x_range if x_range is not None else (-np.inf, np.inf)
+        lat_in, lat_out = self._lattices()
+        x_in, f_in = fcc_slab(*lat_in, lo, hi)
+        x_out, f_out = fcc_slab(*lat_out, lo, hi)
+        n_in_all = int(self._planes()[0][1].sum())
+        ids = np.concatenate([f_in + np.arange(len(x_in)),
+                              n_in_all + f_out + np.arange(len(x_out))]).astype(np.int64)
         x = np.concatenate([x_in, x_out])
         n = len(x)
         inside = np.arange(n) < len(x_in)
@@ -176,7 +200,7 @@ class SodSpherical(Scene):
         p = (c.gamma - 1.0) * rho * e
         cs = np.sqrt(c.gamma * p / rho)
         kind = np.where(frozen, FROZEN, FLUID).astype(np.uint8)
-        return ParticleSet(3, x=x, m=np.full(n, m), e=e, rho=rho, p=p, c=cs, kind=kind)
+        return ParticleSet(3, x=x, m=np.full(n, m), e=e, rho=rho, p=p, c=cs, kind=kind, id=ids)
 
     # reference and metrics -------------------------------------------------------------
     def _ref(self):
