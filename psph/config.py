@@ -135,6 +135,17 @@ RUN_PARAMS = (
            "more than this factor (a strong shock) takes the KD form for the step (0: off)"),
     nonneg("df_kd_s", 0.1, "DF fallback: a particle with S_a < df_kd_s rho_a (a deficient "
            "neighbourhood, vacuum edge) takes the KD form for the step (0: off)"),
+    Param("mood", False, "a posteriori per-particle fallback (after MOOD): a step's particles "
+          "whose new state is invalid or leaves the relaxed local bounds are recomputed for "
+          "that step with the base kernel CkO2 and the KD form (CPU backend; summary.json "
+          "mood_fraction)", bool),
+    nonneg("mood_tol", 0.2, "mood: relaxation of the local bounds, new rho and e within "
+           "[min (1 - mood_tol), max (1 + mood_tol)] of the neighbourhood's values at the "
+           "start of the step (0: no bounds, only invalid states)"),
+    nonneg("mood_stiff", 0.0, "mood: also recompute a particle whose energy limit c_e e/|de/dt| "
+           "falls below mood_stiff x the step (0: off)"),
+    Param("mood_passes", 2, "mood: at most this many recomputations of a step (marks "
+          "accumulate)", int, minimum=1),
     nonneg("s_floor", 0.0, "DF regularisation: S_a floored at s_floor * rho_a (0: off)"),
     nonneg("snap_dt", 0.0, "simulation time between snapshots (0: initial and final only)"),
     nonneg("snap_steps", 0, "steps between snapshots (0: off)", int),
@@ -160,7 +171,7 @@ NGB_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
 #: the method's setup (one H, AV with the run's kernel, its fixed dt rules, no retries,
 #: pure DF): what its figures and the method's tables and columns run with
 METHOD_SETUP = {"h_mode": "fixed", "av_kernel": "same", "c_e": "0", "max_retries": "0",
-                "df_kd_jump": "0", "df_kd_s": "0"}
+                "df_kd_jump": "0", "df_kd_s": "0", "mood": "false"}
 
 
 def eta_d(cfg, dim) -> float:

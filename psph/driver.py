@@ -120,6 +120,7 @@ class Simulation:
         if backend in ("gpu", "auto"):
             self._pick_device()
         self.backend = make_backend(backend, self.kernel, cfg)
+        self._mood_init()
         if getattr(self.backend, "xp", np) is not np:
             self.timers.sync = self.backend.xp.cuda.Device().synchronize
         lo, hi, periodic = scene.box()
@@ -269,8 +270,8 @@ class Simulation:
     def _check_dt(self) -> None:
         """Collective (dt_next is a global minimum): stop with TimeStepCollapse when the
         step fell below DT_COLLAPSE dt, naming the option most likely to help."""
-        if self.dt_next >= DT_COLLAPSE * self.cfg.dt:
-            return
+        if self.dt_next >= DT_COLLAPSE * self.cfg.dt or self._mood_collect is not None:
+            return  # (a mood step checks the step it keeps, after the step)
         what = ("the energy limit c_e e/|de/dt|" if self.cfg.c_e > 0 else "the Courant limit")
         cfg = self.cfg
         if cfg.get("av_kernel") != "base" and not cfg.kernel.endswith("O2"):
@@ -299,6 +300,9 @@ class Simulation:
             vals = what(i)
             msg = (f"step {self.step_no} (t = {self.t:.6g}): particle id {int(ps.id[i])} at "
                    f"x = ({pos}) has {vals}; {n_bad} particle(s) bad")
+        if self._mood_collect is not None:  # a mood step: mark them, decide after the step
+            self._mood_collect.append((to_host(ps.id[bad_local]).copy(), msg))
+            return
         msgs = [m for m in self.comm.allgather(msg) if m]
         raise SimulationFailure(msgs[0])
 
@@ -328,6 +332,8 @@ class Simulation:
         return n_wider > 0
 
     def _check_state(self):
+        if self._mood_mask is not None:
+            self._mood_density()
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         rho, p = ps.rho[:n], ps.p[:n]
         bad = xp.flatnonzero(~(rho > 0) | ~(p > 0) | ~xp.isfinite(rho) | ~xp.isfinite(p)
@@ -345,6 +351,8 @@ class Simulation:
                                   f"(rho = {float(ps.rho[i]):.6g})")
 
     def _check_rhs(self, diag):
+        if self._mood_mask is not None:
+            diag = self._mood_rhs(diag)
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         fluid = ps.kind[:n] == FLUID
         ok = xp.isfinite(ps.dv[:n]).all(axis=1) & xp.isfinite(ps.de[:n])
@@ -354,6 +362,8 @@ class Simulation:
             # S_a at rounding level of rho_a would divide the DF sums by noise
             fb = diag.get("fallback")
             keep = (S == 0) | (S > S_MIN_REL * ps.rho[:n])
+            if diag.get("mood") is not None:  # recomputed by the KD base pass
+                keep |= diag["mood"]
             if fb is not None:  # the KD fallback does not divide by S_a
                 keep |= fb.astype(bool)
                 self.fallback_count += int(fb[fluid].sum())
@@ -431,13 +441,14 @@ class Simulation:
         before it is restored and the step retried with dt / 4, at most
         cfg.max_retries times (each logged in ``self.retries``); then the failure
         propagates. Collective: a failure is raised on every rank alike."""
+        one = self._mood_step if self.mood_on else self.step
         if self.cfg.max_retries == 0:
-            self.step(dt)
+            one(dt)
             return
         saved = self._save_state()
         for attempt in range(self.cfg.max_retries + 1):
             try:
-                self.step(dt)
+                one(dt)
                 return
             except SimulationFailure as exc:
                 if attempt == self.cfg.max_retries or isinstance(exc, TimeStepCollapse):
@@ -448,6 +459,163 @@ class Simulation:
                 self.log(f"step {self.step_no + 1} (t = {self.t:.6g}) retried with dt = "
                          f"{dt / 4:.3g}: {str(exc)[:160]}")
                 dt *= 0.25
+
+    # -- a posteriori per-particle fallback (mood, DESIGN.md 1c) ------------------------
+    def _mood_init(self) -> None:
+        """The fallback's counters and its second backend: the base kernel CkO2 with the
+        KD scheme, on the same config (CPU backend only: the local bounds use its grid)."""
+        cfg = self.cfg
+        self._mood_mask = None      # ids of the particles the current step recomputes
+        self._mood_collect = None   # a mood step: failed checks are collected here
+        self._mood_cur = None
+        self._mood_bounds_at = (None, None)
+        self.mood_count = 0         # fluid particle-steps recomputed with the base pass
+        self.mood_evals = 0         # fluid particle-steps
+        self.mood_redone = 0        # steps redone (at least one particle marked)
+        self.mood_why = {"invalid": 0, "bounds": 0, "stiff": 0}
+        want = bool(cfg.get("mood", False))
+        self.mood_on = want and getattr(self.backend, "name", "") == "cpu"
+        if want and not self.mood_on:
+            self.log(f"mood: off on the {self.backend.name} backend (CPU only)")
+        if self.mood_on:
+            base = cfg.kernel[:3] + "2"
+            self.base_backend = make_backend("cpu", get_kernel(base, self.scene.dim),
+                                             cfg.replace(kernel=base, scheme="KD"))
+            kd = SCHEMES["KD"]
+            self.base_halo_fields = kd.HALO_FIELDS_ADAPTIVE if self.adaptive else kd.HALO_FIELDS
+
+    def _mood_bounds(self):
+        """(ids, vmin, vmax) of rho and e over each owned particle's neighbourhood at the
+        start of the step (the last evaluation's grid), or None where that grid is gone
+        (after a restore or a restart) or mood_tol = 0. Kept per step number, so that a
+        retried step uses the bounds of its start."""
+        at, bounds = self._mood_bounds_at
+        if at == self.step_no and bounds is not None:
+            return bounds
+        bounds = None
+        ps, g = self.ps, getattr(self.backend, "grid", None)
+        if self.cfg.mood_tol > 0 and g is not None and len(g.order) == ps.n:
+            from .robust import local_minmax
+            vmin, vmax = local_minmax(ps, g, ("rho", "e"))
+            bounds = (ps.id[: ps.n_owned].copy(), vmin, vmax)
+        self._mood_bounds_at = (self.step_no, bounds)
+        return bounds
+
+    def _mood_step(self, dt) -> None:
+        """One step with the a posteriori fallback: take it with the run's kernel and
+        scheme; mark the fluid particles whose new state is invalid (a failed state, S_a
+        or rhs check), outside the relaxed local bounds [min (1 - mood_tol), max (1 +
+        mood_tol)] of rho and e over their neighbourhood at the start of the step, or
+        (mood_stiff > 0) cooling so fast that their energy limit c_e e/|de/dt| is below
+        mood_stiff dt; redo the step from its start with the marked particles' density
+        and right-hand side from the base pass (kernel CkO2, scheme KD), at most
+        mood_passes times (marks accumulate). A particle still invalid after that fails
+        the step (SimulationFailure: retried with dt / 4 where max_retries allows)."""
+        cfg, comm = self.cfg, self.comm
+        bounds = self._mood_bounds()
+        saved = self._save_state()
+        marked = np.zeros(0, np.int64)
+        for npass in range(cfg.mood_passes + 1):
+            self._mood_mask = marked if len(marked) else None
+            self._mood_collect = []
+            try:
+                self.step(dt)
+            finally:
+                collected, self._mood_collect = self._mood_collect, None
+                self._mood_mask = self._mood_cur = None
+            trouble = self._mood_troubled(collected, bounds, dt)
+            new = np.setdiff1d(trouble, marked)
+            if comm.allreduce(int(len(new))) == 0 or npass == cfg.mood_passes:
+                break
+            marked = np.union1d(marked, new)
+            self._restore_state(saved)
+        fl = self.ps.kind[: self.ps.n_owned] == FLUID
+        self.mood_evals += int(fl.sum())
+        self.mood_count += int(len(marked))
+        self.mood_redone += int(comm.allreduce(int(len(marked))) > 0)
+        msgs = [m for m in comm.allgather(collected[0][1] if collected else None) if m]
+        if msgs:
+            raise SimulationFailure(msgs[0])
+        self._check_dt()
+
+    def _mood_troubled(self, collected, bounds, dt):
+        """Ids of the owned fluid particles the step should recompute (see _mood_step)."""
+        cfg, ps, n = self.cfg, self.ps, self.ps.n_owned
+        fl = ps.kind[:n] == FLUID
+        ids = [c[0] for c in collected]
+        if ids:
+            self.mood_why["invalid"] += 1
+        if bounds is not None:
+            from .robust import outside_bounds
+            b_ids, vmin, vmax = bounds
+            srt = np.argsort(b_ids)
+            rows = srt[np.searchsorted(b_ids[srt], ps.id[:n])]
+            out = fl & outside_bounds(np.stack([ps.rho[:n], ps.e[:n]], axis=1),
+                                      vmin[rows], vmax[rows], cfg.mood_tol)
+            if out.any():
+                self.mood_why["bounds"] += 1
+                ids.append(ps.id[:n][out])
+        if cfg.mood_stiff > 0 and cfg.c_e > 0:
+            e, de = ps.e[:n], ps.de[:n]
+            cool = fl & (de < 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                stiff = cool & (cfg.c_e * e < -de * cfg.mood_stiff * dt)
+            if stiff.any():
+                self.mood_why["stiff"] += 1
+                ids.append(ps.id[:n][stiff])
+        return np.unique(np.concatenate(ids)) if ids else np.zeros(0, np.int64)
+
+    def _mood_density(self) -> None:
+        """Called from _check_state in a step that recomputes some particles: the base
+        pass's density (and zeta) for all, kept for those particles, then the EOS."""
+        ps, n = self.ps, self.ps.n_owned
+        mask = np.isin(ps.id[:n], self._mood_mask)
+        if not mask.any():
+            self._mood_cur = None
+            return
+        bb = self.base_backend
+        bb.grid, bb.h_search = self.backend.grid, getattr(self.backend, "h_search", None)
+        keep = {k: getattr(ps, k)[:n].copy() for k in ("rho", "H", "zeta")}
+        bb.density(ps)
+        base = {k: getattr(ps, k)[:n].copy() for k in ("rho", "zeta")}
+        ps.H[:n] = keep["H"]  # the same closure (kernel CkO2): equal to h_tol; keep the run's
+        for k in ("rho", "zeta"):
+            getattr(ps, k)[:n] = np.where(mask, base[k], keep[k])
+        self.backend.eos(ps)
+        self._mood_cur = (mask, base)
+
+    def _mood_rhs(self, diag):
+        """Called from _check_rhs: the base pass's right-hand side (KD, kernel CkO2, on
+        the base density of every particle) for the recomputed particles."""
+        if self._mood_cur is None:
+            return diag
+        mask, base = self._mood_cur
+        ps, n = self.ps, self.ps.n_owned
+        mixed = {k: getattr(ps, k)[:n].copy() for k in ("rho", "p", "c", "zeta")}
+        dv, de = ps.dv[:n].copy(), ps.de[:n].copy()
+        for k in ("rho", "zeta"):
+            getattr(ps, k)[:n] = base[k]
+        self.backend.eos(ps)
+        self.domain.update_halos(ps, self.base_halo_fields)
+        db = self.base_backend.rhs(ps)
+        for k, a in mixed.items():
+            getattr(ps, k)[:n] = a
+        self.domain.update_halos(ps, self.base_halo_fields)
+        ps.dv[:n] = np.where(mask[:, None], ps.dv[:n], dv)
+        ps.de[:n] = np.where(mask, ps.de[:n], de)
+        diag = dict(diag)
+        diag["vsig"] = np.where(mask, db["vsig"], diag["vsig"])
+        diag["mood"] = mask
+        return diag
+
+    def _mood_summary(self) -> dict:
+        if not self.mood_on:
+            return {"mood_fraction": None}
+        c = self.comm
+        return {"mood_fraction": c.allreduce(self.mood_count) / max(c.allreduce(self.mood_evals), 1),
+                "mood_particle_steps": c.allreduce(self.mood_count),
+                "mood_steps_redone": c.allreduce(self.mood_redone),
+                "mood_marks": dict(self.mood_why)}
 
     def _save_state(self):
         ps, n = self.ps, self.ps.n_owned
@@ -656,6 +824,7 @@ class Simulation:
             "retries": self.retries,
             "df_fallback_fraction": (self.comm.allreduce(self.fallback_count)
                                      / max(self.comm.allreduce(self.fluid_evals), 1)),
+            **self._mood_summary(),
             "output_log": self.output_log,
             "interrupted": interrupted,
             "config": dict(cfg),
