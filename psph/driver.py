@@ -508,8 +508,9 @@ class Simulation:
         mood_tol)] of rho and e over their neighbourhood at the start of the step, or
         (mood_stiff > 0) cooling so fast that their energy limit c_e e/|de/dt| is below
         mood_stiff dt; redo the step from its start with the marked particles' density
-        and right-hand side from the base pass (kernel CkO2, scheme KD), at most
-        mood_passes times (marks accumulate). A particle still invalid after that fails
+        and right-hand side from the base pass (kernel CkO2, scheme KD), at the start
+        state (re-evaluated) and in the step, at most mood_passes times (marks
+        accumulate). A particle still invalid after that fails
         the step (SimulationFailure: retried with dt / 4 where max_retries allows)."""
         cfg, comm = self.cfg, self.comm
         bounds = self._mood_bounds()
@@ -529,6 +530,7 @@ class Simulation:
                 break
             marked = np.union1d(marked, new)
             self._restore_state(saved)
+            self._mood_restart(marked)
         fl = self.ps.kind[: self.ps.n_owned] == FLUID
         self.mood_evals += int(fl.sum())
         self.mood_count += int(len(marked))
@@ -537,6 +539,18 @@ class Simulation:
         if msgs:
             raise SimulationFailure(msgs[0])
         self._check_dt()
+
+    def _mood_restart(self, marked) -> None:
+        """After a restore: evaluate the start state again with the marked particles
+        from the base pass, so that the redone step's first kick and drift use their
+        base right-hand side too (the step keeps its dt)."""
+        dt_next = self.dt_next
+        self._mood_mask, self._mood_collect = marked, []
+        try:
+            self.evaluate(migrate=True)
+        finally:
+            self._mood_mask = self._mood_cur = self._mood_collect = None
+        self.dt_next = dt_next
 
     def _mood_troubled(self, collected, bounds, dt):
         """Ids of the owned fluid particles the step should recompute (see _mood_step)."""
