@@ -142,6 +142,8 @@ RUN_PARAMS = (
     nonneg("mood_tol", 0.2, "mood: relaxation of the local bounds, new rho and e within "
            "[min (1 - mood_tol), max (1 + mood_tol)] of the neighbourhood's values at the "
            "start of the step (0: no bounds, only invalid states)"),
+    nonneg("mood_s", 0.1, "mood: also recompute a particle whose S_a = rho_a - m_a W_aa "
+           "(the run's kernel, both schemes) is below mood_s rho_a (0: off)"),
     nonneg("mood_stiff", 0.0, "mood: also recompute a particle whose energy limit c_e e/|de/dt| "
            "falls below mood_stiff x the step (0: off)"),
     Param("mood_passes", 2, "mood: at most this many recomputations of a step (marks "

@@ -472,7 +472,7 @@ class Simulation:
         self.mood_count = 0         # fluid particle-steps recomputed with the base pass
         self.mood_evals = 0         # fluid particle-steps
         self.mood_redone = 0        # steps redone (at least one particle marked)
-        self.mood_why = {"invalid": 0, "bounds": 0, "stiff": 0}
+        self.mood_why = {"invalid": 0, "bounds": 0, "S": 0, "stiff": 0}
         want = bool(cfg.get("mood", False))
         self.mood_on = want and getattr(self.backend, "name", "") == "cpu"
         if want and not self.mood_on:
@@ -504,7 +504,8 @@ class Simulation:
     def _mood_step(self, dt) -> None:
         """One step with the a posteriori fallback: take it with the run's kernel and
         scheme; mark the fluid particles whose new state is invalid (a failed state, S_a
-        or rhs check), outside the relaxed local bounds [min (1 - mood_tol), max (1 +
+        or rhs check), whose neighbourhood is deficient for the run's kernel (S_a = rho_a -
+        m_a W_aa below mood_s rho_a, both schemes), outside the relaxed local bounds [min (1 - mood_tol), max (1 +
         mood_tol)] of rho and e over their neighbourhood at the start of the step, or
         (mood_stiff > 0) cooling so fast that their energy limit c_e e/|de/dt| is below
         mood_stiff dt; redo the step from its start with the marked particles' density
@@ -569,6 +570,13 @@ class Simulation:
             if out.any():
                 self.mood_why["bounds"] += 1
                 ids.append(ps.id[:n][out])
+        if cfg.mood_s > 0:  # a deficient neighbourhood of the run's kernel (both schemes)
+            rho = ps.rho[:n]
+            S = rho - ps.m[:n] * self.kernel.w0(ps.H[:n])
+            thin = fl & (S < cfg.mood_s * rho) & (S != 0)  # S_a = 0: no neighbours at all
+            if thin.any():
+                self.mood_why["S"] += 1
+                ids.append(ps.id[:n][thin])
         if cfg.mood_stiff > 0 and cfg.c_e > 0:
             e, de = ps.e[:n], ps.de[:n]
             cool = fl & (de < 0)
