@@ -135,17 +135,15 @@ RUN_PARAMS = (
            "more than this factor (a strong shock) takes the KD form for the step (0: off)"),
     nonneg("df_kd_s", 0.1, "DF fallback: a particle with S_a < df_kd_s rho_a (a deficient "
            "neighbourhood, vacuum edge) takes the KD form for the step (0: off)"),
-    Param("mood", False, "a posteriori per-particle fallback (after MOOD): a step's particles "
+    Param("mood", True, "a posteriori per-particle fallback (after MOOD): a step's particles "
           "whose new state is invalid or leaves the relaxed local bounds are recomputed for "
           "that step with the base kernel CkO2 and the KD form (CPU backend; summary.json "
           "mood_fraction)", bool),
     nonneg("mood_tol", 0.2, "mood: relaxation of the local bounds, new rho and e within "
            "[min (1 - mood_tol), max (1 + mood_tol)] of the neighbourhood's values at the "
            "start of the step (0: no bounds, only invalid states)"),
-    nonneg("mood_s", 0.1, "mood: also recompute a particle whose S_a = rho_a - m_a W_aa "
+    nonneg("mood_s", 0.3, "mood: also recompute a particle whose S_a = rho_a - m_a W_aa "
            "(the run's kernel, both schemes) is below mood_s rho_a (0: off)"),
-    nonneg("mood_stiff", 0.0, "mood: also recompute a particle whose energy limit c_e e/|de/dt| "
-           "falls below mood_stiff x the step (0: off)"),
     Param("mood_passes", 2, "mood: at most this many recomputations of a step (marks "
           "accumulate)", int, minimum=1),
     nonneg("s_floor", 0.0, "DF regularisation: S_a floored at s_floor * rho_a (0: off)"),

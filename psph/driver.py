@@ -472,7 +472,7 @@ class Simulation:
         self.mood_count = 0         # fluid particle-steps recomputed with the base pass
         self.mood_evals = 0         # fluid particle-steps
         self.mood_redone = 0        # steps redone (at least one particle marked)
-        self.mood_why = {"invalid": 0, "bounds": 0, "S": 0, "stiff": 0}
+        self.mood_why = {"invalid": 0, "bounds": 0, "S": 0}
         want = bool(cfg.get("mood", False))
         self.mood_on = want and getattr(self.backend, "name", "") == "cpu"
         if want and not self.mood_on:
@@ -506,9 +506,7 @@ class Simulation:
         scheme; mark the fluid particles whose new state is invalid (a failed state, S_a
         or rhs check), whose neighbourhood is deficient for the run's kernel (S_a = rho_a -
         m_a W_aa below mood_s rho_a, both schemes), outside the relaxed local bounds [min (1 - mood_tol), max (1 +
-        mood_tol)] of rho and e over their neighbourhood at the start of the step, or
-        (mood_stiff > 0) cooling so fast that their energy limit c_e e/|de/dt| is below
-        mood_stiff dt; redo the step from its start with the marked particles' density
+        mood_tol)] of rho and e over their neighbourhood at the start of the step; redo the step from its start with the marked particles' density
         and right-hand side from the base pass (kernel CkO2, scheme KD), at the start
         state (re-evaluated) and in the step, at most mood_passes times (marks
         accumulate). A particle still invalid after that fails
@@ -525,7 +523,7 @@ class Simulation:
             finally:
                 collected, self._mood_collect = self._mood_collect, None
                 self._mood_mask = self._mood_cur = None
-            trouble = self._mood_troubled(collected, bounds, dt)
+            trouble = self._mood_troubled(collected, bounds)
             new = np.setdiff1d(trouble, marked)
             if comm.allreduce(int(len(new))) == 0 or npass == cfg.mood_passes:
                 break
@@ -553,7 +551,7 @@ class Simulation:
             self._mood_mask = self._mood_cur = self._mood_collect = None
         self.dt_next = dt_next
 
-    def _mood_troubled(self, collected, bounds, dt):
+    def _mood_troubled(self, collected, bounds):
         """Ids of the owned fluid particles the step should recompute (see _mood_step)."""
         cfg, ps, n = self.cfg, self.ps, self.ps.n_owned
         fl = ps.kind[:n] == FLUID
@@ -577,14 +575,6 @@ class Simulation:
             if thin.any():
                 self.mood_why["S"] += 1
                 ids.append(ps.id[:n][thin])
-        if cfg.mood_stiff > 0 and cfg.c_e > 0:
-            e, de = ps.e[:n], ps.de[:n]
-            cool = fl & (de < 0)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                stiff = cool & (cfg.c_e * e < -de * cfg.mood_stiff * dt)
-            if stiff.any():
-                self.mood_why["stiff"] += 1
-                ids.append(ps.id[:n][stiff])
         return np.unique(np.concatenate(ids)) if ids else np.zeros(0, np.int64)
 
     def _mood_density(self) -> None:
