@@ -144,6 +144,8 @@ RUN_PARAMS = (
            "start of the step (0: no bounds, only invalid states)"),
     nonneg("mood_s", 0.3, "mood: also recompute a particle whose S_a = rho_a - m_a W_aa "
            "(the run's kernel, both schemes) is below mood_s rho_a (0: off)"),
+    nonneg("mood_grow", 1, "mood: also recompute the particles within the support of a marked "
+           "one, this many layers (0: the marked ones only)", int),
     Param("mood_passes", 2, "mood: at most this many recomputations of a step (marks "
           "accumulate)", int, minimum=1),
     nonneg("s_floor", 0.0, "DF regularisation: S_a floored at s_floor * rho_a (0: off)"),

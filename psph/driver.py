@@ -506,7 +506,8 @@ class Simulation:
         scheme; mark the fluid particles whose new state is invalid (a failed state, S_a
         or rhs check), whose neighbourhood is deficient for the run's kernel (S_a = rho_a -
         m_a W_aa below mood_s rho_a, both schemes), outside the relaxed local bounds [min (1 - mood_tol), max (1 +
-        mood_tol)] of rho and e over their neighbourhood at the start of the step; redo the step from its start with the marked particles' density
+        mood_tol)] of rho and e over their neighbourhood at the start of the step, and
+        (mood_grow) the particles within the support of a marked one; redo the step from its start with the marked particles' density
         and right-hand side from the base pass (kernel CkO2, scheme KD), at the start
         state (re-evaluated) and in the step, at most mood_passes times (marks
         accumulate). A particle still invalid after that fails
@@ -575,7 +576,15 @@ class Simulation:
             if thin.any():
                 self.mood_why["S"] += 1
                 ids.append(ps.id[:n][thin])
-        return np.unique(np.concatenate(ids)) if ids else np.zeros(0, np.int64)
+        if not ids:
+            return np.zeros(0, np.int64)
+        ids = np.unique(np.concatenate(ids))
+        g = getattr(self.backend, "grid", None)
+        if cfg.mood_grow and g is not None and len(g.order) == ps.n:
+            from .robust import grow_marks
+            for _ in range(cfg.mood_grow):  # the marked particles' neighbours too
+                ids = np.union1d(ids, ps.id[:n][fl & grow_marks(ps, g, ids)])
+        return ids
 
     def _mood_density(self) -> None:
         """Called from _check_state in a step that recomputes some particles: the base

@@ -54,3 +54,29 @@ def outside_bounds(new, vmin, vmax, tol):
     """Boolean per row: some column of ``new`` lies outside the relaxed bounds
     [vmin (1 - tol), vmax (1 + tol)] (the fields are positive: a relative relaxation)."""
     return ((new < vmin * (1.0 - tol)) | (new > vmax * (1.0 + tol))).any(axis=1)
+
+
+@njit(parallel=True, cache=True)
+def _grow(n_owned, x, xs, lo, hi, Ha, marked_s, out):
+    for i in prange(n_owned):
+        H2 = Ha[i] * Ha[i]
+        hit = False
+        for k in range(lo.shape[1]):
+            for j in range(lo[i, k], hi[i, k]):
+                if marked_s[j] and pair_r2(x, i, xs, j) < H2:
+                    hit = True
+                    break
+            if hit:
+                break
+        out[i] = hit
+
+
+def grow_marks(ps, grid, marked_ids):
+    """Boolean over the owned particles: the particle or one within its support radius
+    (owned or halo, on ``grid``) has an id in ``marked_ids``."""
+    n = ps.n_owned
+    marked = np.isin(ps.id, marked_ids)
+    out = np.zeros(n, np.bool_)
+    _grow(n, ps.x, grid.sorted(ps.x), grid.lo, grid.hi, np.ascontiguousarray(ps.H[:n]),
+          np.ascontiguousarray(marked[grid.order]), out)
+    return out

@@ -251,10 +251,13 @@ class Noh(Scene):
     name = "noh"
     dim = 1
     summary = "planar Noh problem (wall heating), 1D, exact solution"
-    # df_kd_jump = 10 (measured, DF C4O4: runs, L1(rho) 0.26, 9 % of particle-steps in
-    # the KD form; with the general 20 DF stops at t = 0.31, the time step collapsing)
+    # df_kd_jump = 2, as strong_shock (a shock into cold gas: the KD form across it).
+    # Measured with the mood fallback on (tools/NOTES.md, "Robustness layer, session 3"):
+    # with 10, DF stops on a collapsing time step with 5 of the 9 kernels (the post-shock
+    # gas heats without bound near the wall, over many steps: not a one-step local
+    # violation the fallback sees); with 2, 7 of 9 reach t_end within 40 s.
     defaults = {"H": 0.02, "t_end": 0.6, "dt": 1e-2, "dt_mode": "courant", "cfl": 0.3,
-                "df_kd_jump": 10.0}
+                "df_kd_jump": 2.0}
     params = (
         Param("n_sph", 500, "particles per unit length at rho0 (m = rho0 / n_sph)", int,
               minimum=1, strict_min=True),

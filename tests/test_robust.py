@@ -1,0 +1,106 @@
+"""The a posteriori per-particle fallback (``mood``, psph/driver.py ``_mood_step``, DESIGN.md
+1c): its neighbourhood bounds, that a marked particle takes exactly the base pass (kernel
+CkO2, scheme KD), that nothing changes where nothing is marked, and that it turns a run
+that fails into one that reaches its end."""
+import numpy as np
+import pytest
+
+from psph.backends.cpu import build_grid
+from psph.config import METHOD_SETUP, resolve
+from psph.driver import Simulation, SimulationFailure
+from psph.particles import FLUID, ParticleSet
+from psph.robust import local_minmax, outside_bounds
+from psph.scenes import get_scene
+
+
+def make(scene, **sets):
+    cls = get_scene(scene)
+    cfg = resolve(cls, {}, {"progress": "false", **{k: str(v) for k, v in sets.items()}})
+    return Simulation(cls(cfg), cfg)
+
+
+def test_method_setup_has_mood_off():
+    assert METHOD_SETUP["mood"] == "false"
+    cfg = resolve(get_scene("sod"), {}, dict(METHOD_SETUP))
+    assert cfg.mood is False
+
+
+def test_local_minmax_matches_brute_force():
+    rng = np.random.default_rng(3)
+    n = 300
+    x = rng.uniform(0, 1, (n, 2))
+    H = rng.uniform(0.05, 0.15, n)
+    ps = ParticleSet(2, x=x, v=np.zeros((n, 2)), m=np.ones(n), e=rng.uniform(1, 2, n),
+                     rho=rng.uniform(0.5, 3, n), H=H)
+    g = build_grid(ps.x, ps.n_owned, H.max())
+    vmin, vmax = local_minmax(ps, g, ("rho", "e"))
+    r = np.sqrt(((x[:, None, :] - x[None, :, :]) ** 2).sum(-1))
+    within = r < H[:, None]
+    for f, col in (("rho", 0), ("e", 1)):
+        val = getattr(ps, f)
+        ref_min = np.where(within, val[None, :], np.inf).min(axis=1)
+        ref_max = np.where(within, val[None, :], -np.inf).max(axis=1)
+        assert np.array_equal(vmin[:, col], ref_min)
+        assert np.array_equal(vmax[:, col], ref_max)
+    out = outside_bounds(np.array([[1.0, 1.0], [1.3, 1.0], [0.7, 1.0]]),
+                         np.ones((3, 2)), np.ones((3, 2)), 0.2)
+    assert out.tolist() == [False, True, True]
+
+
+@pytest.mark.parametrize("scheme,h_mode", [("KD", "fixed"), ("DF", "fixed"), ("DF", "adaptive")])
+def test_marked_particles_take_the_base_pass(scheme, h_mode):
+    """With every particle marked, one evaluation of a C4O4 run gives the density and
+    right-hand side of a C4O2 KD run on the same state."""
+    sets = dict(n_sph=400, dt=4e-4, h_mode=h_mode, mood="true")
+    sim = make("sod", kernel="C4O4", scheme=scheme, **sets)
+    ref = make("sod", kernel="C4O2", scheme="KD", **sets)
+    for _ in range(5):  # a state with structure (both runs step alike: only sim's state counts)
+        sim.step(sim.dt_next)
+    ps, n = sim.ps, sim.ps.n_owned
+    for k in ("x", "v", "e", "H"):
+        getattr(ref.ps, k)[:n] = getattr(ps, k)[:n]
+    sim._mood_mask = ps.id[:n].copy()
+    sim.evaluate(migrate=True)
+    sim._mood_mask = sim._mood_cur = None
+    ref.evaluate(migrate=True)
+    fl = ps.kind[:n] == FLUID
+    tol = 0.0 if h_mode == "fixed" else 1e-9
+    for k in ("rho", "de"):
+        a, b = getattr(ps, k)[:n][fl], getattr(ref.ps, k)[:n][fl]
+        assert np.allclose(a, b, rtol=tol, atol=tol * np.abs(b).max()), k
+    assert np.allclose(ps.dv[:n][fl], ref.ps.dv[:n][fl], rtol=tol,
+                       atol=tol * np.abs(ref.ps.dv[:n]).max())
+    # and unmarked, the run's own kernel: the C4O4 density differs
+    sim.evaluate(migrate=True)
+    assert not np.allclose(ps.rho[:n][fl], ref.ps.rho[:n][fl], rtol=1e-6)
+
+
+def test_nothing_marked_is_bit_identical():
+    """mood on with no criterion that can fire (no bounds, no S_a test) takes the same
+    steps as mood off, to the bit: the hooks do nothing where nothing is marked."""
+    sets = dict(n_sph=400, dt=4e-4, t_end=0.02)
+    a = make("sod", mood="false", **sets)
+    b = make("sod", mood="true", mood_tol=0, mood_s=0, **sets)
+    sa, sb = a.run(), b.run()
+    assert sb["mood_fraction"] == 0.0 and sa["mood_fraction"] is None
+    n = a.ps.n_owned
+    for k in ("x", "v", "e", "rho", "dv", "de", "H"):
+        assert np.array_equal(getattr(a.ps, k)[:n], getattr(b.ps, k)[:n]), k
+
+
+def test_sod_default_rarely_falls_back():
+    s = make("sod", n_sph=1000, t_end=0.1).run()
+    assert s["mood_fraction"] is not None and s["mood_fraction"] < 0.01
+
+
+def test_mood_rescues_the_strong_shock_c4o6():
+    """KD C4O6 on Toro's test 3 with psph's other defaults: the time step collapses at
+    t = 0.0035 without the fallback (a particle next to the 1e5 pressure jump expands to
+    rho ~ 1e-5 with the sign-changing kernel); with it the run goes on, and the fallback
+    is counted."""
+    sets = dict(kernel="C4O6", scheme="KD", t_end=0.006)
+    with pytest.raises(SimulationFailure, match="time step fell"):
+        make("strong_shock", mood="false", **sets).run()
+    s = make("strong_shock", mood="true", **sets).run()
+    assert s["failed"] is None and s["t"] == pytest.approx(0.006)
+    assert 0 < s["mood_fraction"] < 0.05 and s["mood_steps_redone"] > 0
