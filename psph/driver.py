@@ -469,6 +469,8 @@ class Simulation:
         self._mood_collect = None   # a mood step: failed checks are collected here
         self._mood_cur = None
         self._mood_bounds_at = (None, None)
+        self._mood_carry = np.zeros(0, np.int64)  # ids marked by the last step's check
+        self._mood_rho_ho = None  # the run's kernel's density where the step mixed in the base
         self.mood_count = 0         # fluid particle-steps recomputed with the base pass
         self.mood_evals = 0         # fluid particle-steps
         self.mood_redone = 0        # steps redone (at least one particle marked)
@@ -515,16 +517,21 @@ class Simulation:
         cfg, comm = self.cfg, self.comm
         bounds = self._mood_bounds()
         saved = self._save_state()
-        marked = np.zeros(0, np.int64)
+        # the particles the last step kept marked start marked (no redo where the same
+        # particles stay troubled, as at a thin neighbourhood); each step's final check
+        # decides anew which stay
+        marked = self._mood_carry
         for npass in range(cfg.mood_passes + 1):
             self._mood_mask = marked if len(marked) else None
             self._mood_collect = []
+            self._mood_rho_ho = None
             try:
                 self.step(dt)
             finally:
                 collected, self._mood_collect = self._mood_collect, None
                 self._mood_mask = self._mood_cur = None
             trouble = self._mood_troubled(collected, bounds)
+            self._mood_carry = trouble
             new = np.setdiff1d(trouble, marked)
             if comm.allreduce(int(len(new))) == 0 or npass == cfg.mood_passes:
                 break
@@ -570,7 +577,8 @@ class Simulation:
                 self.mood_why["bounds"] += 1
                 ids.append(ps.id[:n][out])
         if cfg.mood_s > 0:  # a deficient neighbourhood of the run's kernel (both schemes)
-            rho = ps.rho[:n]
+            # with the run's kernel's density also where the base pass replaced it
+            rho = ps.rho[:n] if self._mood_rho_ho is None else self._mood_rho_ho
             S = rho - ps.m[:n] * self.kernel.w0(ps.H[:n])
             thin = fl & (S < cfg.mood_s * rho) & (S != 0)  # S_a = 0: no neighbours at all
             if thin.any():
@@ -599,6 +607,7 @@ class Simulation:
         keep = {k: getattr(ps, k)[:n].copy() for k in ("rho", "H", "zeta")}
         bb.density(ps)
         base = {k: getattr(ps, k)[:n].copy() for k in ("rho", "zeta")}
+        self._mood_rho_ho = keep["rho"]
         ps.H[:n] = keep["H"]  # the same closure (kernel CkO2): equal to h_tol; keep the run's
         for k in ("rho", "zeta"):
             getattr(ps, k)[:n] = np.where(mask, base[k], keep[k])
