@@ -214,6 +214,8 @@ class Simulation:
         t0 = json.loads(attrs["totals0"]) if isinstance(attrs.get("totals0"), str) else attrs.get("totals0")
         self.totals0 = {"mass": t0["mass"], "momentum": np.array(t0["momentum"]),
                         "energy": t0["energy"]}
+        if isinstance(attrs.get("mood_carry"), str):  # the marks the next step starts with
+            self._mood_carry = np.asarray(json.loads(attrs["mood_carry"]), np.int64)
         cuts = attrs.get("cuts")
         if cuts is not None and int(attrs.get("n_ranks", 0)) == self.comm.size:
             self.domain.set_cuts(np.asarray(cuts, float))
@@ -485,6 +487,11 @@ class Simulation:
                                              cfg.replace(kernel=base, scheme="KD"))
             kd = SCHEMES["KD"]
             self.base_halo_fields = kd.HALO_FIELDS_ADAPTIVE if self.adaptive else kd.HALO_FIELDS
+
+    def _mood_carry_json(self) -> str:
+        """Collective: the ids every rank's last step kept marked (for a restart)."""
+        ids = self.comm.allgather(to_host(self._mood_carry).tolist())
+        return json.dumps(sorted(int(i) for part in ids for i in part))
 
     def _mood_bounds(self):
         """(ids, vmin, vmax) of rho and e over each owned particle's neighbourhood at the
@@ -781,6 +788,7 @@ class Simulation:
                 "config": dict(self.cfg), "reason": reason, "snap_no": self.snap_no,
                 "dt_next": self.dt_next, "next_snap_t": self.next_snap_t,
                 "cuts": np.asarray(self.domain.cuts, float),
+                "mood_carry": self._mood_carry_json(),
                 "totals0": json.dumps({"mass": t0["mass"], "momentum": to_host(t0["momentum"]).tolist(),
                                        "energy": t0["energy"]})})
         self.log(f"snapshot {w.path.name} ({reason}): {w.n_total} particles, mode {w.mode}, "
