@@ -532,12 +532,23 @@ class Simulation:
             self._mood_mask = marked if len(marked) else None
             self._mood_collect = []
             self._mood_rho_ho = None
+            broken = False
             try:
                 self.step(dt)
+            except RuntimeError as exc:
+                # an invalid state carried on (collected, not raised) until the grid
+                # failed (a particle flung astray): this pass marks only what was collected
+                broken = f"step {self.step_no} (t = {self.t:.6g}): {exc}"
             finally:
                 collected, self._mood_collect = self._mood_collect, None
                 self._mood_mask = self._mood_cur = None
-            trouble = self._mood_troubled(collected, bounds)
+            if broken:
+                trouble = (np.unique(np.concatenate([c[0] for c in collected])) if collected
+                           else np.zeros(0, np.int64))
+                if npass == cfg.mood_passes or not len(np.setdiff1d(trouble, marked)):
+                    raise SimulationFailure(collected[0][1] if collected else broken)
+            else:
+                trouble = self._mood_troubled(collected, bounds)
             self._mood_carry = trouble
             new = np.setdiff1d(trouble, marked)
             if comm.allreduce(int(len(new))) == 0 or npass == cfg.mood_passes:
