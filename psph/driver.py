@@ -647,6 +647,7 @@ class Simulation:
             return
         bb = self.base_backend
         bb.grid, bb.h_search = self.backend.grid, getattr(self.backend, "h_search", None)
+        bb.grow = getattr(self.backend, "grow", 0.0)
         keep = {k: getattr(ps, k)[:n].copy() for k in ("rho", "H", "zeta")}
         bb.density(ps)
         base = {k: getattr(ps, k)[:n].copy() for k in ("rho", "zeta")}

@@ -162,6 +162,7 @@ class CPUBackend:
         self.qcb, self.gcb = base.packed()[2:]
         self.eta_d = eta_d(cfg, kernel.dim) if self.adaptive else 0.0
         self.grid = None
+        self.h_search, self.grow = None, 0.0  # set by neighbours()
 
     def neighbours(self, ps, h_search=None, grow=0.0) -> None:
         """Stage 'neighbours': sort all particles by cell (cells of size H, or of the
