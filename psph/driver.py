@@ -503,9 +503,14 @@ class Simulation:
         self.mood_redone = 0        # steps redone (at least one particle marked)
         self.mood_why = {"invalid": 0, "bounds": 0, "S": 0}
         want = bool(cfg.get("mood", False))
-        self.mood_on = want and getattr(self.backend, "name", "") == "cpu"
+        # one process, CPU backend only: under MPI its redo decisions are not yet
+        # collective (a run on 2 ranks hung), so it is off there, said in the log
+        self.mood_on = (want and getattr(self.backend, "name", "") == "cpu"
+                        and self.comm.size == 1)
         if want and not self.mood_on:
-            self.log(f"mood: off on the {self.backend.name} backend (CPU only)")
+            why = (f"the {self.backend.name} backend" if self.comm.size == 1
+                   else f"{self.comm.size} MPI ranks")
+            self.log(f"mood: off with {why} (one CPU process only, for now)")
         if self.mood_on:
             base = cfg.kernel[:3] + "2"
             self.base_backend = make_backend("cpu", get_kernel(base, self.scene.dim),

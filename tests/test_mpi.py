@@ -90,7 +90,8 @@ def run_scene(name, comm, sets):
     from psph.driver import Simulation
     from psph.scenes import get_scene
     cls = get_scene(name)
-    cfg = resolve(cls, {}, {"progress": "false", **sets})
+    # mood (the a posteriori fallback) runs in one CPU process only: off on both sides
+    cfg = resolve(cls, {}, {"progress": "false", "mood": "false", **sets})
     sim = Simulation(cls(cfg), cfg, comm=comm)
     summary = sim.run()
     n = sim.ps.n_owned
