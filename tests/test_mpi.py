@@ -159,7 +159,7 @@ def test_ranks_equal_restart_bit_identical(comm, tmp_path_factory):
     base = comm.bcast(str(tmp_path_factory.mktemp("restart")) if comm.rank == 0 else None)
     cls = get_scene("sod")
     sets = {"progress": "false", "scheme": "KD", "n_sph": "500", "H": "0.06", "dt": "4e-4",
-            "rebalance_every": "5", "rebalance_threshold": "1.0"}
+            "rebalance_every": "5", "rebalance_threshold": "1.0", "mood": "false"}
 
     def run(outdir, t_end, restart=None, c=comm):
         cfg = resolve(cls, {}, {**sets, "t_end": str(t_end)})

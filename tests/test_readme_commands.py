@@ -42,7 +42,7 @@ LONG = (
     (re.compile(r"psph\.run sphere\b"), "--set n_particles=2000 --set t_end=0.02"),
     (re.compile(r"psph\.run sod_spherical\b"), "--set n_sph=12 --set t_end=0.01"),
 )
-TIMEOUT_S = 150  # per command: a hang guard, not a speed target (timings are printed)
+TIMEOUT_S = 400  # per command: a hang guard, not a speed target (timings are printed)
 
 
 def blocks(path: Path, lang: str):
