@@ -216,6 +216,33 @@ __device__ __forceinline__ real pair_r2(const Vec4& pa, const Vec4& pb, real& dx
     return r2;
 }
 
+// One candidate j of sorted particle t: body(j, pb, dx0, dx1, dx2, r2) if r^2 < H^2
+// (SELF = false: not t itself, not at r = 0). Both walks (grid, list) call it.
+template <bool SELF, typename Body>
+__device__ __forceinline__ void visit(int j, i64 t, const Vec4& pa, const Vec4* __restrict__ P,
+                                      real H2, Body& body)
+{
+    if (!SELF && j == t)
+        return;
+    const Vec4 pb = P[j];
+    real dx0, dx1, dx2;
+    const real r2 = pair_r2(pa, pb, dx0, dx1, dx2);
+    if (SELF ? r2 < H2 : (r2 < H2 && r2 != R(0.0)))
+        body(j, pb, dx0, dx1, dx2, r2);
+}
+
+__device__ __forceinline__ real pair_vr(const Vec4& va, const Vec4& vb, real dx0, real dx1,
+                                        real dx2)
+{
+    // v_ab . r_ab, summed in the numba loops' order
+    real vr = dx0 * (va.x - vb.x);
+    if (DIM > 1)
+        vr += dx1 * (va.y - vb.y);
+    if (DIM > 2)
+        vr += dx2 * (va.z - vb.z);
+    return vr;
+}
+
 struct Walk {
     int k, j, jend;  // current row, candidate, end of the row
 };
@@ -272,15 +299,8 @@ __device__ __forceinline__ void for_each_neighbour(bool active, i64 t, const Vec
         return;
     for (int k = 0; k < NROWS; ++k) {
         const int2 rg = rr[k];
-        for (int j = rg.x; j < rg.y; ++j) {
-            if (!SELF && j == t)
-                continue;
-            const Vec4 pb = P[j];
-            real dx0, dx1, dx2;
-            const real r2 = pair_r2(pa, pb, dx0, dx1, dx2);
-            if (SELF ? r2 < H2 : (r2 < H2 && r2 != R(0.0)))
-                body(j, pb, dx0, dx1, dx2, r2);
-        }
+        for (int j = rg.x; j < rg.y; ++j)
+            visit<SELF>(j, t, pa, P, H2, body);
     }
 #endif
 }
@@ -304,16 +324,8 @@ __device__ __forceinline__ void for_each_listed(bool active, i64 t, const Vec4& 
     if (!active)
         return;
     const int* l = lists + t;
-    for (int k = 0; k < cnt; ++k) {
-        const int j = l[(i64)k * n];
-        if (!SELF && j == t)
-            continue;
-        const Vec4 pb = P[j];
-        real dx0, dx1, dx2;
-        const real r2 = pair_r2(pa, pb, dx0, dx1, dx2);
-        if (SELF ? r2 < H2 : (r2 < H2 && r2 != R(0.0)))
-            body(j, pb, dx0, dx1, dx2, r2);
-    }
+    for (int k = 0; k < cnt; ++k)
+        visit<SELF>(l[(i64)k * n], t, pa, P, H2, body);
 }
 
 // The walk of sorted particle t: its list where it has a complete one (0 <= lcount[t]

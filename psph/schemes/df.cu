@@ -89,11 +89,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
 #endif
             const Vec4 vb = V[j];
             const Vec4 tb = T[j];
-            real vr = dx0 * (va.x - vb.x);
-            if (DIM > 1)
-                vr += dx1 * (va.y - vb.y);
-            if (DIM > 2)
-                vr += dx2 * (va.z - vb.z);
+            const real vr = pair_vr(va, vb, dx0, dx1, dx2);
             const real r = psqrt(r2);
             const real q = r * inv_Ha;
             if (q < R(1.0)) {  // gather: the DF sums over r < H_a
@@ -158,11 +154,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
 #endif
             const Vec4 vb = V[j];
             const Vec4 tb = T[j];
-            real vr = dx0 * (va.x - vb.x);
-            if (DIM > 1)
-                vr += dx1 * (va.y - vb.y);
-            if (DIM > 2)
-                vr += dx2 * (va.z - vb.z);
+            const real vr = pair_vr(va, vb, dx0, dx1, dx2);
             const real ck = pb.w * (pa_rho2 + tb.w) * fk;
             k0 += ck * dx0;
             k1 += ck * dx1;

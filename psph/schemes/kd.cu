@@ -66,11 +66,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
 #endif
             const Vec4 vb = V[j];
             const Vec4 tb = T[j];
-            real vr = dx0 * (va.x - vb.x);
-            if (DIM > 1)
-                vr += dx1 * (va.y - vb.y);
-            if (DIM > 2)
-                vr += dx2 * (va.z - vb.z);
+            const real vr = pair_vr(va, vb, dx0, dx1, dx2);
             const real r = psqrt(r2);
 #if ADAPTIVE
             const real rhobar = R(0.5) * (ta.x + tb.x);
