@@ -730,6 +730,8 @@ class Simulation:
         particle is fluid (on the GPU a mask index is a scan and a host sync)."""
         if self.all_fluid:
             arr += inc
+        elif isinstance(arr, np.ndarray):  # numpy: the same sums without the gathers
+            np.add(arr, inc, out=arr, where=fl if arr.ndim == 1 else fl[:, None])
         else:
             arr[fl] += inc[fl]
 

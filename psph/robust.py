@@ -45,8 +45,9 @@ def local_minmax(ps, grid, fields=("rho", "e")):
     vals = np.ascontiguousarray(np.stack([getattr(ps, f) for f in fields], axis=1)[grid.order])
     vmin = np.empty((n, len(fields)))
     vmax = np.empty((n, len(fields)))
-    _local_minmax(n, ps.x, grid.sorted(ps.x), grid.lo, grid.hi, np.ascontiguousarray(ps.H[:n]),
-                  vals, vmin, vmax)
+    Ha = np.ascontiguousarray(ps.H[:n])
+    lo, hi = grid.reach(ps.x, Ha)
+    _local_minmax(n, ps.x, grid.sorted(ps.x), lo, hi, Ha, vals, vmin, vmax)
     return vmin, vmax
 
 
@@ -77,6 +78,7 @@ def grow_marks(ps, grid, marked_ids):
     n = ps.n_owned
     marked = np.isin(ps.id, marked_ids)
     out = np.zeros(n, np.bool_)
-    _grow(n, ps.x, grid.sorted(ps.x), grid.lo, grid.hi, np.ascontiguousarray(ps.H[:n]),
-          np.ascontiguousarray(marked[grid.order]), out)
+    Ha = np.ascontiguousarray(ps.H[:n])
+    lo, hi = grid.reach(ps.x, Ha)
+    _grow(n, ps.x, grid.sorted(ps.x), lo, hi, Ha, np.ascontiguousarray(marked[grid.order]), out)
     return out

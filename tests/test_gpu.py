@@ -366,7 +366,7 @@ def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, **opt
     ps0, dom, H = random_set(dim, seed, h_scale=1.6)
     cfg = make_cfg(kernel=kernel, scheme=scheme, H=H, av=True, ac=True, alpha=1.0,
                    alpha_tc=0.5, h_mode="adaptive", n_ngb=ADAPTIVE_NGB[dim], h_tol=1e-10,
-                   h_iter_max=50, h_grow=1.25)
+                   h_iter_max=50, h_grow=1.25, cpu_trim=False)  # numba in the GPU's order
     ps0.H[:] = 0.5 * H
     k = get_kernel(kernel, dim)
     cpu = CPUBackend(k, cfg) if cpu_opts is None else gpu.GPUBackend(k, cfg, **cpu_opts)

@@ -7,6 +7,14 @@ Memory is O(N) however empty the bounding box is (a ball expanding into vacuum, 
 particles flying far away): no per-cell array exists. The three cells ix-1..ix+1 of a
 row are consecutive keys, so each particle needs 1 (1D), 3 (2D) or 9 (3D) key ranges,
 stored as ``lo, hi`` (n_owned, 3^(d-1)) and reused by the density and rhs stages.
+
+Adaptive mode (``cpu_trim``, default on): the particles of a key are sorted by x as well,
+so each row of cells is sorted by x, and a stage cuts each particle's rows to the x range
+it can reach (``Grid.reach``: two binary searches a row). The cells follow the largest
+H_a; without the cut a particle with a small H_a walks the candidates of the largest
+(on the default Sod, 8x more than its neighbours). The cut drops only candidates with
+|x_a - x_b| >= the reach, which the distance test rejects anyway, and keeps the order of
+the rest: the sums are those of the uncut walk of the same sorted set.
 """
 from __future__ import annotations
 
@@ -71,15 +79,76 @@ def _ranges(n_owned, ic, nc, skeys, lo, hi):
                 r += 1
 
 
+@njit(parallel=True, cache=True)
+def _cut_rows(x, xs0, lo, hi, R, lo2, hi2):
+    """lo2, hi2: each row range of lo, hi cut to the candidates j with
+    x_i - R_i <= xs0[j] <= x_i + R_i (xs0 ascending within every row), padded by a
+    few ulps so that no candidate with |dx| < R_i is cut."""
+    for i in prange(lo.shape[0]):
+        xi = x[i, 0]
+        r = R[i] * (1.0 + 1e-12) + 1e-14 * abs(xi)
+        a = xi - r
+        b = xi + r
+        for k in range(lo.shape[1]):
+            l = lo[i, k]
+            h = hi[i, k]
+            if h > l:
+                row = xs0[l:h]
+                lo2[i, k] = l + np.searchsorted(row, a, side="left")
+                hi2[i, k] = l + np.searchsorted(row, b, side="right")
+            else:
+                lo2[i, k] = l
+                hi2[i, k] = h
+
+
+@njit(parallel=True, cache=True)
+def _rhs_reach(Ha, Hs, lo, hi, R):
+    """R_i = max(H_i, the largest H_j among i's candidates): every b with
+    r_ab < max(H_a, H_b) lies within it."""
+    for i in prange(lo.shape[0]):
+        m = Ha[i]
+        for k in range(lo.shape[1]):
+            for j in range(lo[i, k], hi[i, k]):
+                if Hs[j] > m:
+                    m = Hs[j]
+        R[i] = m
+
+
 class Grid:
     """Result of the neighbour stage: sorted copies of the fields the pair loops read
-    (suffix s), the sort order and each owned particle's key ranges."""
+    (suffix s), the sort order and each owned particle's key ranges. ``xs0``: the
+    sorted x coordinates when every row is sorted by x (``reach`` cuts rows), else
+    None."""
 
-    def __init__(self, order, me, lo, hi):
-        self.order, self.me, self.lo, self.hi = order, me, lo, hi
+    def __init__(self, order, me, lo, hi, xs0=None):
+        self.order, self.me, self.lo, self.hi, self.xs0 = order, me, lo, hi, xs0
+        self._cut = None  # (R, lo, hi) of the last rhs_reach: reused for smaller reaches
 
     def sorted(self, field):
         return np.ascontiguousarray(field[self.order])
+
+    def reach(self, x, R):
+        """(lo, hi) of the owned particles cut to |dx| <= R_i (array over the owned
+        particles); the uncut ranges where rows are not sorted by x."""
+        if self.xs0 is None or self.lo.shape[0] == 0:
+            return self.lo, self.hi
+        if self._cut is not None and np.all(R <= self._cut[0]):
+            return self._cut[1], self._cut[2]  # a superset: the distance test does the rest
+        lo2, hi2 = np.empty_like(self.lo), np.empty_like(self.hi)
+        _cut_rows(x, self.xs0, self.lo, self.hi, np.ascontiguousarray(R, dtype=np.float64),
+                  lo2, hi2)
+        return lo2, hi2
+
+    def rhs_reach(self, x, Ha, Hs):
+        """(lo, hi) for a pair loop over r < max(H_a, H_b)."""
+        if self.xs0 is None or self.lo.shape[0] == 0:
+            return self.lo, self.hi
+        R = np.empty(self.lo.shape[0])
+        _rhs_reach(np.ascontiguousarray(Ha[:self.lo.shape[0]]), Hs, self.lo, self.hi, R)
+        self._cut = None
+        lo, hi = self.reach(x, R)
+        self._cut = (R, lo, hi)
+        return lo, hi
 
     def mean_neighbours(self, ps, H):
         """Mean number of neighbours (r < H, self excluded) of owned particles; a
@@ -107,7 +176,9 @@ def _count_neighbours(n_owned, x, xs, lo, hi, H):
     return float(out.sum() - n_owned)
 
 
-def build_grid(x, n_owned, H) -> Grid:
+def build_grid(x, n_owned, H, sort_x=False) -> Grid:
+    """The grid of cells of size H; ``sort_x``: the particles of a key ordered by x too
+    (rows sorted by x, so Grid.reach can cut them)."""
     n, dim = x.shape
     if n == 0:
         z = np.zeros((0, 3 ** (dim - 1)), np.int64)
@@ -123,7 +194,12 @@ def build_grid(x, n_owned, H) -> Grid:
     np.minimum(ic, nc - 1, out=ic)  # x == xmax exactly can round up to nc
     key = np.empty(n, np.int64)
     _keys(ic, nc, key)
-    order = np.argsort(key, kind="stable")
+    if not sort_x:
+        order = np.argsort(key, kind="stable")
+    elif dim == 1:  # the key grows with x
+        order = np.argsort(x[:, 0], kind="stable")
+    else:
+        order = np.lexsort((x[:, 0], key))
     skeys = key[order]
     me = np.empty(n, np.int64)
     me[order] = np.arange(n)
@@ -131,7 +207,8 @@ def build_grid(x, n_owned, H) -> Grid:
     lo = np.empty((n_owned, nr), np.int64)
     hi = np.empty((n_owned, nr), np.int64)
     _ranges(n_owned, ic, nc, skeys, lo, hi)
-    return Grid(order, me[:n_owned], lo, hi)
+    return Grid(order, me[:n_owned], lo, hi,
+                np.ascontiguousarray(x[order, 0]) if sort_x else None)
 
 
 class CPUBackend:
@@ -163,13 +240,16 @@ class CPUBackend:
         self.eta_d = eta_d(cfg, kernel.dim) if self.adaptive else 0.0
         self.grid = None
         self.h_search, self.grow = None, 0.0  # set by neighbours()
+        # adaptive: rows sorted by x and cut to each particle's reach (module doc)
+        self.trim = self.adaptive and bool(getattr(cfg, "cpu_trim", True))
 
     def neighbours(self, ps, h_search=None, grow=0.0) -> None:
         """Stage 'neighbours': sort all particles by cell (cells of size H, or of the
         search radius ``h_search`` >= every H_a in adaptive mode) and find the key
         ranges. ``grow`` > 0: the next closure lets each H_a grow to at most
         min(grow H_a, h_search) (0: to h_search)."""
-        self.grid = build_grid(ps.x, ps.n_owned, self.H if h_search is None else h_search)
+        self.grid = build_grid(ps.x, ps.n_owned, self.H if h_search is None else h_search,
+                               sort_x=self.trim)
         self.h_search = h_search
         self.grow = float(grow or 0.0)
 
@@ -178,7 +258,8 @@ class CPUBackend:
         adaptive closure aims at, n_ngb), on the current grid."""
         g = self.grid
         out = np.zeros(ps.n_owned, np.int64)
-        _count_within(ps.n_owned, ps.x, g.sorted(ps.x), g.lo, g.hi, ps.H, out)
+        lo, hi = g.reach(ps.x, ps.H[:ps.n_owned])
+        _count_within(ps.n_owned, ps.x, g.sorted(ps.x), lo, hi, ps.H, out)
         return out
 
     def density(self, ps) -> dict | None:
@@ -194,7 +275,11 @@ class CPUBackend:
         n, cfg = ps.n_owned, self.cfg
         status = np.empty(n, np.int8)
         iters = np.empty(n, np.int32)
-        density_adaptive(n, ps.x, ps.kind, ps.m, g.sorted(ps.x), g.sorted(ps.m), g.lo, g.hi,
+        # the closure's bracket top: min(grow H_a, h_search), or h_search
+        top = (np.minimum(self.grow * ps.H[:n], self.h_search) if self.grow > 0
+               else np.full(n, float(self.h_search)))
+        lo, hi = g.reach(ps.x, top)
+        density_adaptive(n, ps.x, ps.kind, ps.m, g.sorted(ps.x), g.sorted(ps.m), lo, hi,
                          self.sigma, self.n, self.qc, self.gc, self.qcb, self.gcb,
                          self.high_order, self.eta_d, cfg.h_tol, cfg.h_iter_max,
                          self.h_search, self.grow, ps.H, ps.rho, ps.zeta, status, iters)
@@ -217,9 +302,10 @@ class CPUBackend:
         g, cfg, n = self.grid, self.cfg, ps.n_owned
         vsig = np.empty(n)
         srt = g.sorted
-        common = (srt(ps.x), srt(ps.v), srt(ps.e), srt(ps.m), srt(ps.rho), srt(ps.p), srt(ps.c),
-                  g.lo, g.hi)
         Hs = srt(ps.H)
+        lo, hi = g.rhs_reach(ps.x, ps.H, Hs) if self.adaptive else (g.lo, g.hi)
+        common = (srt(ps.x), srt(ps.v), srt(ps.e), srt(ps.m), srt(ps.rho), srt(ps.p), srt(ps.c),
+                  lo, hi)
         if cfg.scheme == "KD":
             self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.kind, g.me, *common,
                             self.H, self.n, self.gc, self.normf, cfg.av, cfg.alpha, cfg.beta,
