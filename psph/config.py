@@ -126,6 +126,16 @@ RUN_PARAMS = (
           "of the same base: dissipative everywhere) or same (the run's kernel, the method's; "
           "anti-dissipative beyond the O4/O6 kernels' minimum)",
           str, choices=("same", "base")),
+    Param("av_switch", "none", "per-particle AV switch: none (constant alpha, the "
+          "method's) or balsara (Pi_ab times s_ab = (s_a + s_b)/2, s_a = max(f_a, "
+          "alpha_min/alpha), Balsara's f_a = |div v_a| / (|div v_a| + |curl v_a| + "
+          "av_switch_eps c_a / H_a): alpha_ab between alpha_min and alpha; div v and curl "
+          "v from the density pass with the base kernel CkO2's gradient)",
+          str, choices=("none", "balsara")),
+    nonneg("alpha_min", 0.0, "av_switch: floor of the switched alpha_ab (and beta_ab "
+           "= beta alpha_ab / alpha); at most alpha"),
+    positive("av_switch_eps", 1e-4, "av_switch = balsara: eps of the noise term eps c_a / "
+             "H_a in the Balsara factor's denominator (H_a: the support radius)"),
     Param("ac", True, "artificial conductivity on/off", bool),
     nonneg("alpha_tc", 0.01, "artificial conductivity coefficient"),
     nonneg("eps_df", 0.0, "DF regularisation: r^2 + eps_df H^2 in the DF denominators (0: off)"),
@@ -177,7 +187,7 @@ NGB_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
 #: the method's setup (one H, AV with the run's kernel, its fixed dt rules, no retries,
 #: pure DF): what its figures and the method's tables and columns run with
 METHOD_SETUP = {"h_mode": "fixed", "av_kernel": "same", "c_e": "0", "max_retries": "0",
-                "df_kd_jump": "0", "df_kd_s": "0", "mood": "false"}
+                "df_kd_jump": "0", "df_kd_s": "0", "mood": "false", "av_switch": "none"}
 
 
 def eta_d(cfg, dim) -> float:
@@ -286,6 +296,9 @@ def resolve(scene_cls, toml_values=None, set_values=None) -> Config:
     cfg = Config(values)
     if not cfg.H > 0:
         raise ConfigError(f"H={cfg.H!r} is out of range; allowed: H > 0")
+    if cfg.get("av_switch", "none") != "none" and cfg.alpha_min > cfg.alpha:
+        raise ConfigError(f"alpha_min={cfg.alpha_min!r} is out of range; allowed: "
+                          f"0 <= alpha_min <= alpha (alpha = {cfg.alpha!r})")
     if cfg.h_mode == "adaptive":
         check_n_ngb(cfg.n_ngb, cfg.kernel, scene_cls.dim)
     scene_cls.validate(cfg)

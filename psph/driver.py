@@ -11,8 +11,10 @@ One evaluation of the right-hand side (the stage names are the timer names):
     density     rho = sum_b m_b W_ab (owned fluid particles); adaptive: H_a from the
                 closure, iterated per particle (a root beyond the search radius
                 widens it and repeats halos, neighbours, density)
-    eos         p, c from rho, e
-    halos_rho   halo copies of the scheme's HALO_FIELDS (rho, p, c; adaptive: + H, zeta)
+    eos         p, c from rho, e; with av_switch the AV switch factor av_s from the
+                density pass's div v and curl v and c (psph.schemes.common.balsara_switch)
+    halos_rho   halo copies of the scheme's HALO_FIELDS (rho, p, c; adaptive: + H, zeta;
+                av_switch: + av_s)
     rhs         dv/dt, de/dt of the scheme (KD or DF) with AV and AC
     dt          global minimum of cfg.dt (fixed) or the Courant and force limits
                 (courant), and of the energy limit c_e e / |de/dt|; a step below
@@ -111,6 +113,8 @@ class Simulation:
         self.adaptive = cfg.get("h_mode", "fixed") == "adaptive"
         self.halo_fields = (self.scheme.HALO_FIELDS_ADAPTIVE if self.adaptive
                             else self.scheme.HALO_FIELDS)
+        if cfg.get("av_switch", "none") != "none" and cfg.av:
+            self.halo_fields = self.halo_fields + ("av_s",)
         self.h_log = []
         self.retries = []
         self.fallback_count = 0   # DF particle-evaluations in the KD fallback form
@@ -277,6 +281,7 @@ class Simulation:
             ps.drop_halos()
         with T("eos"):
             b.eos(ps)
+            b.av_switch_factor(ps)
         self._check_state()
         with T("halos_rho"):
             d.update_halos(ps, self.halo_fields)

@@ -20,6 +20,9 @@ Fields (names as in the equations and in the HDF5 snapshots):
     zeta grad-h factor of the adaptive KD force, grad_a W_ab(H_a) + zeta_a grad_a
          W~_ab(H_a) (W~ the base kernel; see psph.schemes.common.density_adaptive);
          0 in fixed mode; recomputed every evaluation, not stored
+    av_s AV switch factor s_a of av_switch = balsara (alpha_ab = alpha (s_a + s_b) / 2,
+         psph.schemes.common.balsara_switch); 1 (constant alpha) otherwise and for
+         FROZEN particles; recomputed every evaluation, not stored
 
 Arrays are numpy here; a GPU backend holds the same names as device arrays.
 """
@@ -34,6 +37,7 @@ FROZEN = 1
 FIELDS = {
     "x": "vec", "v": "vec", "m": "f8", "e": "f8", "rho": "f8", "p": "f8", "c": "f8",
     "id": "i8", "kind": "u1", "dv": "vec", "de": "f8", "H": "f8", "zeta": "f8",
+    "av_s": "f8",
 }
 #: fields written to snapshots, in this order
 SNAPSHOT_FIELDS = ("x", "v", "m", "rho", "e", "p", "id", "kind", "dv", "de", "H")
@@ -65,6 +69,8 @@ class ParticleSet:
                 a = np.arange(n, dtype=np.int64)
             elif name == "kind":
                 a = np.zeros(n, dtype=np.uint8)
+            elif name == "av_s":
+                a = np.ones(n)
             else:
                 a = np.zeros((n, dim) if kind == "vec" else n)
             if kind == "vec":

@@ -44,7 +44,8 @@ def evaluate(ps, cfg, box=None, periodic=None, density=True):
         n = ps.n_owned
         ps.p[:n] = (cfg.gamma - 1) * ps.rho[:n] * ps.e[:n]
         ps.c[:n] = np.sqrt(cfg.gamma * ps.p[:n] / ps.rho[:n])
-    dom.update_halos(ps, ("rho", "p", "c"))
+    backend.av_switch_factor(ps)  # a no-op without av_switch
+    dom.update_halos(ps, ("rho", "p", "c", "av_s"))
     return backend.rhs(ps), backend
 
 

@@ -100,6 +100,30 @@ def test_nvrtc_compiles(dim, scheme):
         gpu.compile_sources(dim, "C6O6", scheme, True, True, "float64", arch="sm_90", **over)
 
 
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_nvrtc_compiles_av_switch(dim, scheme):
+    """av_switch = balsara (AV_SWITCH 1: div v and curl v in both density kernels, the
+    switched Pi_ab in the rhs): the Latin square's three kernels of _compile_cases (all
+    nine kernels over the three dimensions; the switch's code depends on DIM and the
+    base kernel) fixed and adaptive H, float64 and float32, with av_kernel base and
+    same; the switch off is every other compile test."""
+    _need_nvrtc()
+    kernels = sorted({k for k, *_ in _compile_cases(dim, scheme)})
+    for kernel in kernels:
+        for adaptive in (False, True):
+            srcs = gpu.compile_sources(dim, kernel, scheme, True, True, "float64",
+                                       arch="sm_90", av_kernel="base", adaptive=adaptive,
+                                       av_switch=True)
+            assert "#define AV_SWITCH 1" in srcs["density"] and "#define AV_SWITCH 1" in srcs["rhs"]
+    gpu.compile_sources(dim, kernels[0], scheme, True, True, "float32", arch="sm_90",
+                        av_switch=True)
+    gpu.compile_sources(dim, kernels[1], scheme, True, False, "float64", arch="sm_90",
+                        av_kernel="same", av_switch=True, nsub=1, compact=True)
+    off = gpu.build_sources(dim, kernels[0], scheme, True, True)
+    assert "#define AV_SWITCH 0" in off["density"] and "#define AV_SWITCH 0" in off["rhs"]
+
+
 def test_every_kernel_dim_scheme_is_compiled():
     seen = {(s, k) for d in (1, 2, 3) for s in SCHEMES for k, *_ in _compile_cases(d, s)}
     assert len(seen) == 2 * 9
@@ -180,10 +204,14 @@ def _run_both(dim, kernel, scheme, seed, ps_dom=None, cfg_over=None, **opts):
         b.neighbours(ps)
         b.density(ps)
         b.eos(ps)
+        b.av_switch_factor(ps)  # av_switch: av_s from div v, curl v (else a no-op)
     err = {f: _rel(getattr(pg, f)[: pg.n_owned], getattr(pc, f)[: pc.n_owned])
-           for f in FIELDS_DENSITY}
-    dom.update_halos(pc, ("rho", "p", "c"))
-    for f in ("rho", "p", "c"):
+           for f in FIELDS_DENSITY + ("av_s",)}
+    if cpu.av_switch:
+        err["div"] = _rel(dev.div.get(), cpu.div)
+        err["curl"] = _rel(dev.curl.get(), cpu.curl)
+    dom.update_halos(pc, ("rho", "p", "c", "av_s"))
+    for f in ("rho", "p", "c", "av_s"):
         getattr(pg, f)[:] = getattr(pc, f)
     dc, dg = cpu.rhs(pc), dev.rhs(pg)
     assert set(dg) == set(dc)
@@ -357,7 +385,8 @@ ADAPTIVE_NGB = {1: 12.0, 2: 20.0, 3: 60.0}
 LAST_GRID = {}  # the GPU grid of the last _run_both_adaptive (its neighbour lists)
 
 
-def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, **opts):
+def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, cfg_over=None,
+                       **opts):
     """CPU and GPU on copies of one random set in adaptive mode: the closure (H, rho,
     zeta compared on their own), then the rhs on identical inputs (the CPU's rho, p, c,
     H, zeta, halos refreshed). The search radius is the set's H; ``grow`` > 0 bounds
@@ -366,7 +395,7 @@ def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, **opt
     ps0, dom, H = random_set(dim, seed, h_scale=1.6)
     cfg = make_cfg(kernel=kernel, scheme=scheme, H=H, av=True, ac=True, alpha=1.0,
                    alpha_tc=0.5, h_mode="adaptive", n_ngb=ADAPTIVE_NGB[dim], h_tol=1e-10,
-                   h_iter_max=50, h_grow=1.25)
+                   h_iter_max=50, h_grow=1.25, **(cfg_over or {}))
     ps0.H[:] = 0.5 * H
     k = get_kernel(kernel, dim)
     cpu = CPUBackend(k, cfg) if cpu_opts is None else gpu.GPUBackend(k, cfg, **cpu_opts)
@@ -377,11 +406,15 @@ def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, **opt
         b.neighbours(ps, H, grow)
         st[name] = b.density(ps)
         b.eos(ps)
+        b.av_switch_factor(ps)  # a no-op without av_switch
     LAST_GRID["gpu"] = dev.grid
     assert (st["cpu"]["status"] == 0).all() and (st["gpu"]["status"] == 0).all()
     n = pc.n_owned
-    err = {f: _rel(getattr(pg, f)[:n], getattr(pc, f)[:n]) for f in ("rho", "p", "c", "H", "zeta")}
-    fields = ("rho", "p", "c", "H", "zeta")
+    fields = ("rho", "p", "c", "H", "zeta", "av_s")
+    err = {f: _rel(getattr(pg, f)[:n], getattr(pc, f)[:n]) for f in fields}
+    if getattr(cpu, "av_switch", False) and isinstance(cpu, CPUBackend):
+        err["div"] = _rel(dev.div.get(), cpu.div)
+        err["curl"] = _rel(dev.curl.get(), cpu.curl)
     dom.update_halos(pc, fields)
     for f in fields:
         getattr(pg, f)[:] = getattr(pc, f)
@@ -472,3 +505,33 @@ def test_adaptive_sources_compile():
                 gpu.compile_sources(dim, kernel, scheme, True, True, "float64", adaptive=True)
                 gpu.compile_sources(dim, kernel, scheme, True, True, "float32", adaptive=True,
                                     av_kernel="base")
+
+
+# -- the per-particle AV switch (av_switch = balsara) -----------------------------------
+SWITCH = dict(av_switch="balsara", alpha_min=0.05, av_switch_eps=0.05, av_kernel="base")
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_av_switch_matches_numba(dim, scheme):
+    """av_switch = balsara: div v, |curl v| (density pass), av_s and the switched rhs
+    agree with numba to rounding, fixed and adaptive H; bit-identical with nsub = 1 and
+    fmad off (the same operations in the same order)."""
+    for i, kernel in enumerate(("C2O2", "C4O4", "C6O6")):
+        err, cpu, *_ = _run_both(dim, kernel, scheme, seed=300 + 10 * dim + i, cfg_over=SWITCH)
+        assert cpu.av_switch and {"div", "curl", "av_s"} <= set(err)
+        REPORT[f"av_switch {dim}D {scheme} {kernel}"] = err
+        bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
+        assert not bad, (kernel, bad)
+        err, *_ = _run_both(dim, kernel, scheme, seed=300 + 10 * dim + i, cfg_over=SWITCH,
+                            nsub=1, fmad=False)
+        assert max(err.values()) == 0.0, (kernel, err)
+        err = _run_both_adaptive(dim, kernel, scheme, seed=600 + 10 * dim + i, cfg_over=SWITCH)
+        REPORT[f"av_switch adaptive {dim}D {scheme} {kernel}"] = err
+        assert {"div", "curl", "av_s"} <= set(err)
+        bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
+        assert not bad, (kernel, bad)
+        err = _run_both_adaptive(dim, kernel, scheme, seed=600 + 10 * dim + i, cfg_over=SWITCH,
+                                 nsub=1, fmad=False)
+        assert max(err.values()) == 0.0, (kernel, err)

@@ -163,6 +163,10 @@ class CPUBackend:
         self.eta_d = eta_d(cfg, kernel.dim) if self.adaptive else 0.0
         self.grid = None
         self.h_search, self.grow = None, 0.0  # set by neighbours()
+        # AV switch (av_switch = balsara): div v, |curl v| from the density pass with the
+        # base kernel's gradient, the factor s_a from them in av_switch()
+        self.av_switch = cfg.get("av_switch", "none") != "none" and bool(cfg.av)
+        self.div = self.curl = np.zeros(0)
 
     def neighbours(self, ps, h_search=None, grow=0.0) -> None:
         """Stage 'neighbours': sort all particles by cell (cells of size H, or of the
@@ -187,18 +191,37 @@ class CPUBackend:
         per-particle ``status`` (psph.schemes.common.H_OK, ...) and ``iters``."""
         g = self.grid
         from ..schemes.common import density, density_adaptive
+        n = ps.n_owned
+        grad = self.av_switch
+        if grad:
+            vel = (ps.v, g.sorted(ps.v))
+            self.div, self.curl = np.empty(n), np.empty(n)
+        else:
+            vel = (ps.v[:0], ps.v[:0])
         if not self.adaptive:
-            density(ps.n_owned, ps.x, ps.kind, g.sorted(ps.x), g.sorted(ps.m), g.lo, g.hi,
-                    self.H, self.n, self.qc, self.normw, ps.rho)
+            density(n, ps.x, ps.kind, g.sorted(ps.x), g.sorted(ps.m), g.lo, g.hi,
+                    self.H, self.n, self.qc, self.normw, ps.rho,
+                    grad, *vel, self.gcb, self.normf, self.div, self.curl)
             return None
-        n, cfg = ps.n_owned, self.cfg
+        cfg = self.cfg
         status = np.empty(n, np.int8)
         iters = np.empty(n, np.int32)
         density_adaptive(n, ps.x, ps.kind, ps.m, g.sorted(ps.x), g.sorted(ps.m), g.lo, g.hi,
                          self.sigma, self.n, self.qc, self.gc, self.qcb, self.gcb,
                          self.high_order, self.eta_d, cfg.h_tol, cfg.h_iter_max,
-                         self.h_search, self.grow, ps.H, ps.rho, ps.zeta, status, iters)
+                         self.h_search, self.grow, ps.H, ps.rho, ps.zeta, status, iters,
+                         grad, *vel, self.div, self.curl)
         return {"status": status, "iters": iters}
+
+    def av_switch_factor(self, ps) -> None:
+        """Stage 'av_switch' (after the EOS, which gives c_a): ps.av_s of the owned
+        particles from the last density pass's div v and |curl v|
+        (psph.schemes.common.balsara_switch; FROZEN particles 1); a no-op without the
+        switch (av_s stays 1)."""
+        if not self.av_switch:
+            return
+        from ..schemes.common import balsara_switch
+        balsara_av_s(np, self, ps, balsara_switch)
 
     def eos(self, ps) -> None:
         """Stage 'eos': ideal gas p = (gamma - 1) rho e, c = sqrt(gamma p / rho), owned
@@ -220,12 +243,13 @@ class CPUBackend:
         common = (srt(ps.x), srt(ps.v), srt(ps.e), srt(ps.m), srt(ps.rho), srt(ps.p), srt(ps.c),
                   g.lo, g.hi)
         Hs = srt(ps.H)
+        sw = (self.av_switch, ps.av_s, srt(ps.av_s))
         if cfg.scheme == "KD":
             self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.kind, g.me, *common,
                             self.H, self.n, self.gc, self.normf, cfg.av, cfg.alpha, cfg.beta,
                             cfg.eps, cfg.ac, cfg.alpha_tc, self.gc_av, self.own_av,
                             self.adaptive, ps.H, ps.zeta, Hs, srt(ps.zeta), self.sigma,
-                            self.gcb, self.high_order, ps.dv, ps.de, vsig)
+                            self.gcb, self.high_order, *sw, ps.dv, ps.de, vsig)
             return {"vsig": vsig}
         S = np.empty(n)
         fallback = np.zeros(n, np.uint8)
@@ -234,5 +258,22 @@ class CPUBackend:
                         cfg.av, cfg.alpha, cfg.beta, cfg.eps, cfg.ac, cfg.alpha_tc,
                         cfg.eps_df, cfg.s_floor, cfg.df_norm == "moment", self.gc_av,
                         self.adaptive, ps.H, Hs, self.sigma, cfg.df_kd_jump, cfg.df_kd_s,
-                        ps.dv, ps.de, vsig, S, fallback)
+                        *sw, ps.dv, ps.de, vsig, S, fallback)
         return {"vsig": vsig, "S": S, "fallback": fallback}
+
+
+def balsara_av_s(xp, backend, ps, switch) -> None:
+    """ps.av_s[:n_owned] of either backend (``xp`` numpy or cupy, the backend's div and
+    curl arrays of the owned particles): the Balsara factor of the fluid particles, 1
+    for FROZEN ones. One function, so both backends form it with the same operations."""
+    cfg, n = backend.cfg, ps.n_owned
+    s_min = cfg.alpha_min / cfg.alpha if cfg.alpha > 0 else 0.0
+    H = ps.H[:n] if backend.adaptive else backend.H
+    s = xp.empty(n)
+    switch(xp, backend.div[:n], backend.curl[:n], xp.asarray(ps.c[:n]),
+           xp.asarray(H) if backend.adaptive else H, cfg.av_switch_eps, s_min, s)
+    s = xp.where(xp.asarray(ps.kind[:n]) == 1, 1.0, s)
+    if isinstance(ps.av_s, np.ndarray) and xp is not np:
+        ps.av_s[:n] = s.get()
+    else:
+        ps.av_s[:n] = s

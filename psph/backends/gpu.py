@@ -87,7 +87,7 @@ def _c_list(coefs) -> str:
 
 
 def _prefix(dim, nsub=2, dtype=None, kernel=None, av=None, ac=None, compact=False,
-            cap=32, av_kernel="same", df_norm="S", adaptive=False) -> str:
+            cap=32, av_kernel="same", df_norm="S", adaptive=False, av_switch=False) -> str:
     """The #define lines of one module: the grid needs DIM and NSUB only, density adds
     the float type and kernel, the rhs adds the AV and AC switches."""
     if dim not in (1, 2, 3):
@@ -119,9 +119,10 @@ def _prefix(dim, nsub=2, dtype=None, kernel=None, av=None, ac=None, compact=Fals
             f"#define KERNEL_GC {_c_list(gc)}",
             f"#define KERNEL_Q0 {float(qc[0])!r}",
             f"#define ADAPTIVE {1 if adaptive else 0}",
+            f"#define AV_SWITCH {1 if av_switch else 0}",
             f"#define HIGH_ORDER {0 if kernel.name.endswith('O2') else 1}",
         ]
-        if adaptive:  # the closure's base kernel CkO2
+        if adaptive or av_switch:  # the closure's / the switch's base kernel CkO2
             from ..kernels import get_kernel
             _, _, qcb, gcb = get_kernel(kernel.name[:3] + "2", kernel.dim).packed()
             lines += [f"#define KERNEL_NQB {len(qcb)}", f"#define KERNEL_QCB {_c_list(qcb)}",
@@ -152,21 +153,25 @@ def av_gradient(kernel, av_kernel="same"):
 
 
 def build_sources(dim, kernel_name, scheme, av, ac, dtype="float64", nsub=2,
-                  compact=False, av_kernel="same", df_norm="S", adaptive=False) -> dict:
+                  compact=False, av_kernel="same", df_norm="S", adaptive=False,
+                  av_switch=False) -> dict:
     """The specialised CUDA sources ``{"grid", "density", "rhs"}`` (strings) of one
     configuration. Needs neither CuPy nor a device. ``compact``: the neighbour walk
     with per-lane lists (see common.cuh); ``av_kernel``, ``df_norm``: the config keys;
-    ``adaptive``: h_mode = adaptive."""
+    ``adaptive``: h_mode = adaptive; ``av_switch``: the per-particle AV switch (div v
+    and curl v in the density pass, Pi_ab times (s_a + s_b) / 2 in the rhs)."""
     from ..kernels import get_kernel
 
     if scheme not in ("KD", "DF"):
         raise ValueError(f"scheme={scheme!r}; allowed: KD, DF")
     kernel = get_kernel(kernel_name, dim)
     grid = _prefix(dim, nsub) + _read(SOURCE_FILES["grid"])
-    density = (_prefix(dim, nsub, dtype, kernel, compact=compact, adaptive=adaptive)
+    density = (_prefix(dim, nsub, dtype, kernel, compact=compact, adaptive=adaptive,
+                       av_switch=av_switch)
                + _inline_common(_read(SOURCE_FILES["density"])))
     rhs = (_prefix(dim, nsub, dtype, kernel, bool(av), bool(ac), compact=compact,
-                   av_kernel=av_kernel, df_norm=df_norm, adaptive=adaptive)
+                   av_kernel=av_kernel, df_norm=df_norm, adaptive=adaptive,
+                   av_switch=av_switch)
            + _inline_common(_read(SOURCE_FILES[scheme])))
     return {"grid": grid, "density": density, "rhs": rhs}
 
@@ -209,13 +214,13 @@ def _compile_cached(src, name, options):
 
 def compile_sources(dim, kernel_name, scheme, av, ac, dtype, arch="sm_90", nsub=2,
                     fmad=True, compact=False, av_kernel="same", df_norm="S",
-                    adaptive=False) -> dict:
+                    adaptive=False, av_switch=False) -> dict:
     """Build the specialised sources of one configuration and compile each with NVRTC
     for ``arch``, WITHOUT a device (CI proves the sources compile this way). Returns the
     sources as :func:`build_sources` does; raises :class:`NVRTCCompileError` with the
     NVRTC log on error. Identical sources are compiled once per process."""
     srcs = build_sources(dim, kernel_name, scheme, av, ac, dtype, nsub, compact, av_kernel,
-                         df_norm, adaptive)
+                         df_norm, adaptive, av_switch)
     opts = nvrtc_options(fmad) + (f"--gpu-architecture={arch}",)
     for name, src in srcs.items():
         _compile_cached(src, f"{name}.cu", opts)
@@ -336,9 +341,13 @@ class GPUBackend:
         self.list_k = None        # capacity of the next evaluation's lists
         self.list_max = 0         # longest list of the last evaluation
         self.grow = 0.0
+        # AV switch (av_switch = balsara): div v, |curl v| of the density pass (the
+        # backend's arrays), the factor ps.av_s from them in av_switch_factor()
+        self.av_switch = cfg.get("av_switch", "none") != "none" and bool(cfg.av)
+        self.div = self.curl = None
         srcs = build_sources(d, kernel.name, cfg.scheme, cfg.av, cfg.ac, self.dtype, self.nsub,
                              compact, cfg.get("av_kernel", "same"), cfg.get("df_norm", "S"),
-                             self.adaptive)
+                             self.adaptive, self.av_switch)
         opts = nvrtc_options(fmad)
         rhs_opts = opts + ((f"--maxrregcount={int(maxrreg)}",) if maxrreg else ())
         self._mod = {k: _module(src, rhs_opts if k == "rhs" else opts) for k, src in srcs.items()}
@@ -474,9 +483,19 @@ class GPUBackend:
         P = self._gather_pos(ps)
         kind = self._dev(ps.kind, cp.uint8)
         rho = self._dev(ps.rho, cp.float64)
+        if self.av_switch:  # velocities for div v and curl v (av_switch_factor)
+            V = cp.empty((g.n, 4), self.real)
+            self._launch("density", "gather_vel", g.n, np.int64(g.n), g.order,
+                         self._dev(ps.v, cp.float64), V)
+            self.div, self.curl = cp.empty(g.n_owned), cp.empty(g.n_owned)
+            grad = (V, self.div, self.curl)
+        else:
+            none = cp.zeros((1, 4), self.real)
+            grad = (none, cp.zeros(1), cp.zeros(1))
         if not self.adaptive:
             self._launch("density", "density", g.n, np.int64(g.n), np.int64(g.n_owned), g.order,
-                         kind, P, g.scell, g.ranges, self._r(self.H), self._r(self.normw), rho)
+                         kind, P, g.scell, g.ranges, self._r(self.H), self._r(self.normw), rho,
+                         grad[0], self._r(self.normf), *grad[1:])
             self._write_back(ps, "rho", rho, g.n_owned)
             return None
         n, cfg = g.n_owned, self.cfg
@@ -492,7 +511,7 @@ class GPUBackend:
                      kind, P, g.scell, g.ranges, self._r(self.sigma), self._r(self.eta_d),
                      self._r(cfg.h_tol), np.int32(cfg.h_iter_max), self._r(self.h_search),
                      self._r(self.grow), Hs, lists, lcount, np.int32(K), H, rho, zeta,
-                     status, iters)
+                     status, iters, *grad)
         del Hs
         g.lists, g.lcount, g.K = lists, lcount, K
         if K:
@@ -517,19 +536,30 @@ class GPUBackend:
         self._write_back(ps, "p", p, n)
         self._write_back(ps, "c", c, n)
 
+    def av_switch_factor(self, ps) -> None:
+        """Stage 'av_switch' (after the EOS): ps.av_s of the owned particles from the
+        last density pass's div v and |curl v| (as the CPU backend's, the same
+        elementwise operations in CuPy); a no-op without the switch."""
+        if not self.av_switch:
+            return
+        from ..schemes.common import balsara_switch
+        from .cpu import balsara_av_s
+        balsara_av_s(self.cp, self, ps, balsara_switch)
+
     def _gather_rhs(self, ps):
         g, cp = self.grid, self.cp
         P = cp.empty((g.n, 4), self.real)
         V = cp.empty((g.n, 4), self.real)
         T = cp.empty((g.n, 4), self.real)
         HZ = cp.empty((g.n if self.adaptive else 1, 2), self.real)
+        AS = cp.empty(g.n if self.av_switch else 1, self.real)
         f64 = cp.float64
         self._launch("rhs", "gather_rhs", g.n, np.int64(g.n), g.order,
                      self._dev(ps.x, f64), self._dev(ps.v, f64), self._dev(ps.m, f64),
                      self._dev(ps.e, f64), self._dev(ps.rho, f64), self._dev(ps.p, f64),
                      self._dev(ps.c, f64), self._dev(ps.H, f64), self._dev(ps.zeta, f64),
-                     *self._xmin3(), P, V, T, HZ)
-        return P, V, T, HZ
+                     self._dev(ps.av_s, f64), *self._xmin3(), P, V, T, HZ, AS)
+        return P, V, T, HZ, AS
 
     def rhs(self, ps) -> dict:
         """Stage 'rhs': fill the owned rows of ps.dv, ps.de; return per-particle
@@ -541,7 +571,7 @@ class GPUBackend:
         if ps.dv.shape[0] < n or ps.de.shape[0] < n:
             raise ValueError(f"ps.dv / ps.de hold {ps.dv.shape[0]} / {ps.de.shape[0]} rows, "
                              f"the owned particles are {n}")
-        P, V, T, HZ = self._gather_rhs(ps)
+        P, V, T, HZ, AS = self._gather_rhs(ps)
         # the kernels write rows [0, n_owned) only: straight into a contiguous cupy
         # ps.dv / ps.de, else into device buffers copied back below
         if not host and ps.dv.flags.c_contiguous and ps.dv.dtype == cp.float64:
@@ -565,7 +595,7 @@ class GPUBackend:
             lists = (none, none, np.int32(0))
         if self.scheme_name == "KD":
             self._launch("rhs", "rhs_kd", g.n, *head, Hw, r(self.normf), *av, HZ,
-                         r(self.sigma), *lists, dv, de, vsig)
+                         r(self.sigma), *lists, AS, dv, de, vsig)
             out = {"vsig": vsig}
         else:
             S = cp.empty(n)
@@ -573,7 +603,7 @@ class GPUBackend:
             self._launch("rhs", "rhs_df", g.n, *head, Hw, r(self.normw), r(self.normf),
                          r(self.w0), *av, r(cfg.eps_df), r(cfg.s_floor), HZ, r(self.sigma),
                          r(cfg.get("df_kd_jump", 0.0)), r(cfg.get("df_kd_s", 0.0)), *lists,
-                         fallback, dv, de, vsig, S)
+                         AS, fallback, dv, de, vsig, S)
             out = {"vsig": vsig, "S": S, "fallback": fallback}
         if host:
             ps.dv[:n] = dv[:n].get()

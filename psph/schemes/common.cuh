@@ -24,6 +24,10 @@
 //     ADAPTIVE        1: per-particle support radii H_a (h_mode = adaptive)
 //     HIGH_ORDER      1: the kernel is O4/O6 (its base kernel CkO2 differs from it)
 //     KERNEL_NQB, KERNEL_QCB, KERNEL_NGB, KERNEL_GCB   Q and G of the base kernel CkO2
+//                     (defined when ADAPTIVE or AV_SWITCH)
+//     AV_SWITCH       1: per-particle AV switch (av_switch = balsara): the density pass
+//                     also forms div v and |curl v| with the base kernel's gradient, the
+//                     rhs multiplies Pi_ab by (s_a + s_b) / 2 (s: the sorted av_s)
 // and it inlines this file where a .cu file says #include "common.cuh".
 //
 // Neighbours: the particles are sorted by cell key (psph/backends/grid.cu). Thread t
@@ -243,6 +247,35 @@ __device__ __forceinline__ real pair_vr(const Vec4& va, const Vec4& vb, real dx0
     return vr;
 }
 
+__device__ __forceinline__ real pair_curl(const Vec4& va, const Vec4& vb, real dx0, real dx1,
+                                          real dx2, real& k0, real& k1, real& k2)
+{
+    // v_ab . r_ab (returned) and v_ab x r_ab (2D: z only; 1D: 0), psph.schemes.common.
+    // pair_curl's operations in its order
+    const real dv0 = va.x - vb.x;
+    real vr = dx0 * dv0;
+    k0 = R(0.0);
+    k1 = R(0.0);
+    k2 = R(0.0);
+    if (DIM > 1) {
+        const real dv1 = va.y - vb.y;
+        vr += dx1 * dv1;
+        k2 = dv0 * dx1 - dv1 * dx0;
+        if (DIM > 2) {
+            const real dv2 = va.z - vb.z;
+            vr += dx2 * dv2;
+            k0 = dv1 * dx2 - dv2 * dx1;
+            k1 = dv2 * dx0 - dv0 * dx2;
+        }
+    }
+    return vr;
+}
+
+__device__ __forceinline__ real curl_norm(real k0, real k1, real k2)
+{
+    return psqrt(k0 * k0 + k1 * k1 + k2 * k2);
+}
+
 struct Walk {
     int k, j, jend;  // current row, candidate, end of the row
 };
@@ -374,6 +407,22 @@ extern "C" __global__ void gather_pos(i64 n, const i64* __restrict__ order,
     P[t] = a;
 }
 
+extern "C" __global__ void gather_vel(i64 n, const i64* __restrict__ order,
+                                      const double* __restrict__ v, Vec4* __restrict__ V)
+{
+    // velocities of the sorted particles (the density pass's div v and curl v)
+    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
+    if (t >= n)
+        return;
+    const i64 o = order[t];
+    Vec4 b;
+    b.x = (real)v[o * DIM];
+    b.y = DIM > 1 ? (real)v[o * DIM + (DIM > 1 ? 1 : 0)] : R(0.0);
+    b.z = DIM > 2 ? (real)v[o * DIM + (DIM > 2 ? 2 : 0)] : R(0.0);
+    b.w = R(0.0);
+    V[t] = b;
+}
+
 extern "C" __global__ void gather_rhs(i64 n, const i64* __restrict__ order,
                                       const double* __restrict__ x,
                                       const double* __restrict__ v,
@@ -383,10 +432,11 @@ extern "C" __global__ void gather_rhs(i64 n, const i64* __restrict__ order,
                                       const double* __restrict__ p,
                                       const double* __restrict__ c,
                                       const double* __restrict__ Hp,
-                                      const double* __restrict__ zeta, double xmin0,
+                                      const double* __restrict__ zeta,
+                                      const double* __restrict__ av_s, double xmin0,
                                       double xmin1, double xmin2, Vec4* __restrict__ P,
                                       Vec4* __restrict__ V, Vec4* __restrict__ T,
-                                      Vec2* __restrict__ HZ)
+                                      Vec2* __restrict__ HZ, real* __restrict__ AS)
 {
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     if (t >= n)
@@ -410,5 +460,8 @@ extern "C" __global__ void gather_rhs(i64 n, const i64* __restrict__ order,
     T[t] = s;
 #if ADAPTIVE
     HZ[t] = Vec2{(real)Hp[o], (real)zeta[o]};
+#endif
+#if AV_SWITCH
+    AS[t] = (real)av_s[o];
 #endif
 }

@@ -93,22 +93,96 @@ def conductivity_theta(alpha_tc, pa, pb, ea, eb, rhobar):
     return alpha_tc * np.sqrt(abs(pa - pb) / rhobar) * (ea - eb) / rhobar
 
 
+@njit(cache=True, inline="always")
+def pair_curl(x, v, i, xs, vs, j, dim):
+    """(v_ab . r_ab, (v_ab x r_ab)_x, _y, _z) of owned particle i and sorted particle j;
+    in 2D only the z component (the others 0), in 1D all three 0. The pair term of the
+    velocity divergence and curl estimates (:func:`velocity_gradients`)."""
+    dx0 = x[i, 0] - xs[j, 0]
+    dv0 = v[i, 0] - vs[j, 0]
+    vr = dx0 * dv0
+    k0 = 0.0
+    k1 = 0.0
+    k2 = 0.0
+    if dim > 1:
+        dx1 = x[i, 1] - xs[j, 1]
+        dv1 = v[i, 1] - vs[j, 1]
+        vr += dx1 * dv1
+        k2 = dv0 * dx1 - dv1 * dx0
+        if dim > 2:
+            dx2 = x[i, 2] - xs[j, 2]
+            dv2 = v[i, 2] - vs[j, 2]
+            vr += dx2 * dv2
+            k0 = dv1 * dx2 - dv2 * dx1
+            k1 = dv2 * dx0 - dv0 * dx2
+    return vr, k0, k1, k2
+
+
+@njit(cache=True, inline="always")
+def curl_norm(k0, k1, k2):
+    """|(k0, k1, k2)|, the components summed in axis order."""
+    return np.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
+
+
 @njit(parallel=True, cache=True)
-def density(n_owned, x, kind, xs, ms, lo, hi, H, n, qc, norm, rho):
+def density(n_owned, x, kind, xs, ms, lo, hi, H, n, qc, norm, rho,
+            grad, v, vs, gcb, normf, div, curl):
     """rho_a = sum_b m_b W_ab over all neighbours, self term included, for owned FLUID
-    particles; FROZEN particles keep their rho. ``norm`` = sigma / H^d."""
+    particles; FROZEN particles keep their rho. ``norm`` = sigma / H^d.
+
+    With ``grad`` also the SPH velocity divergence and curl of the same pass, with the
+    gradient of the positive base kernel CkO2 (``gcb``, ``normf`` = sigma / H^(d+2)):
+        div v_a  = -(1 / rho_a) sum_b m_b v_ab . grad_a W~_ab
+        curl v_a =  (1 / rho_a) sum_b m_b v_ab x grad_a W~_ab
+    into ``div`` (signed) and ``curl`` (its magnitude) (the AV switch,
+    :func:`balsara_switch`); FROZEN particles: 0."""
     H2 = H * H
     inv_H = 1.0 / H
+    dim = x.shape[1]
     for i in prange(n_owned):
         if kind[i] == FROZEN:
+            if grad:
+                div[i] = 0.0
+                curl[i] = 0.0
             continue
         s = 0.0
+        sd = 0.0   # sum m f~ v_ab . r_ab
+        c0 = 0.0   # sum m f~ v_ab x r_ab
+        c1 = 0.0
+        c2 = 0.0
         for k in range(lo.shape[1]):
             for j in range(lo[i, k], hi[i, k]):
                 r2 = pair_r2(x, i, xs, j)
                 if r2 < H2:
-                    s += ms[j] * kernel_w(np.sqrt(r2) * inv_H, n, qc)
+                    q = np.sqrt(r2) * inv_H
+                    s += ms[j] * kernel_w(q, n, qc)
+                    if grad and r2 != 0.0:
+                        vr, k0, k1, k2 = pair_curl(x, v, i, xs, vs, j, dim)
+                        fm = ms[j] * kernel_f(q, n, gcb)
+                        sd += fm * vr
+                        c0 += fm * k0
+                        c1 += fm * k1
+                        c2 += fm * k2
         rho[i] = s * norm
+        if grad:
+            g = normf / rho[i]
+            div[i] = -sd * g
+            curl[i] = curl_norm(c0, c1, c2) * g
+
+
+def balsara_switch(xp, div, curl, c, H, eps, s_min, out):
+    """The per-particle AV switch factor s_a of av_switch = balsara (Balsara 1995,
+    J. Comput. Phys. 121, 357), elementwise (numpy or cupy ``xp``: the same operations,
+    so the same values on both backends):
+        f_a = |div v_a| / (|div v_a| + |curl v_a| + eps c_a / H_a),  s_a = max(f_a, s_min)
+    (s_min = alpha_min / alpha); 0 <= f_a < 1: f -> 1 for pure compression, 0 for pure
+    rotation and for a uniform state. The pair's viscosity is Pi_ab (s_a + s_b) / 2, so
+    alpha_ab = alpha (s_a + s_b) / 2 lies in [alpha_min, alpha]. Writes ``out``."""
+    a = xp.abs(div)
+    den = a + curl + eps * c / H
+    f = a / xp.where(den > 0.0, den, 1.0)  # den = 0 only where a = 0 (c = 0: cold gas)
+    out[...] = xp.maximum(f, s_min)
+    return out
 
 
 @njit(cache=True, inline="always")
@@ -132,7 +206,7 @@ H_NO_CONVERGENCE = 2
 @njit(parallel=True, cache=True)
 def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb, gcb,
                      high_order, eta_d, tol, max_iter, h_search, grow, H, rho, zeta, status,
-                     iters):
+                     iters, grad, v, vs, div, curl):
     """Adaptive support radius (h_mode = adaptive), density and grad-h factor of owned
     FLUID particles (FROZEN ones keep H, rho; zeta = 0).
 
@@ -152,13 +226,19 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
         zeta_a = sum_b m_b (d w(q) + q^2 g(q)) / T~,   T~ = -sum_b m_b q^2 g~(q)
     so that grad_a rho_a + (d rho_a / d H_a) grad_a H_a = sum_b m_b [grad W_ab(H_a) +
     zeta_a grad W~_ab(H_a)]; for an O2 kernel 1 + zeta_a = 1 / Omega_a (Springel &
-    Hernquist 2002; Price 2012 eq. 93). ``iters`` counts the sums formed."""
+    Hernquist 2002; Price 2012 eq. 93). ``iters`` counts the sums formed.
+
+    With ``grad`` also div v_a and |curl v_a| (as :func:`density`) with the base kernel's
+    gradient at the accepted H_a, formed in the same passes as the closure's sums."""
     dim = x.shape[1]
     for i in prange(n_owned):
         status[i] = H_OK
         iters[i] = 0
         if kind[i] == FROZEN:
             zeta[i] = 0.0
+            if grad:
+                div[i] = 0.0
+                curl[i] = 0.0
             continue
         target = m[i] * eta_d
         top = min(grow * H[i], h_search) if grow > 0.0 else h_search
@@ -171,6 +251,10 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
         swh = 0.0
         tq = 0.0
         th = 0.0
+        sd = 0.0
+        c0 = 0.0
+        c1 = 0.0
+        c2 = 0.0
         for it in range(max_iter):
             iters[i] = it + 1
             h2 = h * h
@@ -179,6 +263,10 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
             tq = 0.0    # -sum m q^2 g~(q)
             swh = 0.0   # sum m w(q), run's kernel
             th = 0.0    # sum m (d w(q) + q^2 g(q)), run's kernel
+            sd = 0.0    # grad: sum m g~ v_ab . r_ab
+            c0 = 0.0    # grad: sum m g~ v_ab x r_ab
+            c1 = 0.0
+            c2 = 0.0
             for k in range(lo.shape[1]):
                 for j in range(lo[i, k], hi[i, k]):
                     r2 = pair_r2(x, i, xs, j)
@@ -188,6 +276,13 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
                         gb = kernel_f(q, n, gcb)
                         sw += ms[j] * wb
                         tq -= ms[j] * q * q * gb
+                        if grad and r2 != 0.0:
+                            vr, k0, k1, k2 = pair_curl(x, v, i, xs, vs, j, dim)
+                            fm = ms[j] * gb
+                            sd += fm * vr
+                            c0 += fm * k0
+                            c1 += fm * k1
+                            c2 += fm * k2
                         if high_order:
                             wh = kernel_w(q, n, qc)
                             gh = kernel_f(q, n, gc)
@@ -226,6 +321,10 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
             norm *= inv_h
         H[i] = h
         rho[i] = swh * norm
+        if grad:
+            g = norm * inv_h * inv_h / rho[i]   # sigma / h^(d+2) / rho_a
+            div[i] = -sd * g
+            curl[i] = curl_norm(c0, c1, c2) * g
         # zeta = 0 where the closure did not set H_a (its root lies beyond h_search: the
         # driver widens, or at the cap H_a = h_search does not follow rho_a)
         zeta[i] = th / tq if (tq > 0.0 and done) else 0.0

@@ -7,10 +7,16 @@ extern "C" __global__ void density(i64 n, i64 n_owned, const i64* __restrict__ o
                                    const unsigned char* __restrict__ kind,
                                    const Vec4* __restrict__ P, const int* __restrict__ scell,
                                    const int2* __restrict__ ranges, real H, real norm,
-                                   double* __restrict__ rho)
+                                   double* __restrict__ rho, const Vec4* __restrict__ V,
+                                   real normf, double* __restrict__ div,
+                                   double* __restrict__ curl)
 {
     // rho_a = sum_b m_b W_ab over all neighbours, self term included, for owned FLUID
     // particles; FROZEN particles keep their rho. ``norm`` = sigma / H^d.
+    // AV_SWITCH: also div v_a = -(1/rho_a) sum_b m_b v_ab . grad W~_ab and |curl v_a|,
+    // curl v_a = (1/rho_a) sum_b m_b v_ab x grad W~_ab, with the base kernel's gradient
+    // (``normf`` = sigma / H^(d+2); V: sorted velocities), FROZEN: 0 (psph.schemes.
+    // common.density).
     // No early return: every lane of a warp takes part in the neighbour walk.
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
@@ -20,12 +26,45 @@ extern "C" __global__ void density(i64 n, i64 n_owned, const i64* __restrict__ o
     const Vec4 a = active ? P[t] : Vec4{};
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     real s = R(0.0);
+#if AV_SWITCH
+    const Vec4 va = active ? V[t] : Vec4{};
+    real sd = R(0.0);   // sum m f~ v_ab . r_ab
+    real c0 = R(0.0);   // sum m f~ v_ab x r_ab
+    real c1 = R(0.0);
+    real c2 = R(0.0);
+#endif
     for_each_neighbour<true>(active, t, a, P, rr, H2,
-        [&](int, const Vec4& b, real, real, real, real r2) {
-            s += b.w * kernel_w(psqrt(r2) * inv_H);
+        [&](int j, const Vec4& b, real dx0, real dx1, real dx2, real r2) {
+            const real q = psqrt(r2) * inv_H;
+            s += b.w * kernel_w(q);
+#if AV_SWITCH
+            if (r2 != R(0.0)) {
+                real k0, k1, k2;
+                const real vr = pair_curl(va, V[j], dx0, dx1, dx2, k0, k1, k2);
+                const real fm = b.w * kernel_f_base(q);
+                sd += fm * vr;
+                c0 += fm * k0;
+                c1 += fm * k1;
+                c2 += fm * k2;
+            }
+#endif
         });
-    if (active)
-        rho[i] = (double)(s * norm);
+    if (i < n_owned && !active) {  // FROZEN
+#if AV_SWITCH
+        div[i] = 0.0;
+        curl[i] = 0.0;
+#endif
+        return;
+    }
+    if (active) {
+        const real rh = s * norm;
+        rho[i] = (double)rh;
+#if AV_SWITCH
+        const real g = normf / rh;
+        div[i] = (double)(-sd * g);
+        curl[i] = (double)(curl_norm(c0, c1, c2) * g);
+#endif
+    }
 }
 
 extern "C" __global__ void eos(i64 n_owned, const unsigned char* __restrict__ kind,
@@ -103,7 +142,10 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
                                             double* __restrict__ rho,
                                             double* __restrict__ zeta,
                                             signed char* __restrict__ status,
-                                            int* __restrict__ iters)
+                                            int* __restrict__ iters,
+                                            const Vec4* __restrict__ V,
+                                            double* __restrict__ div,
+                                            double* __restrict__ curl)
 {
     // psph.schemes.common.density_adaptive: the H_a closure with the base kernel
     // (Newton, bisection safeguard, bracket top min(grow H_a, h_search); grow <= 0:
@@ -111,6 +153,8 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     // FLUID particles (FROZEN: zeta = 0).
     // K > 0: the first pass also writes the particle's neighbour list (see common.cuh;
     // Hs = the sorted H before this closure) and later passes walk it.
+    // AV_SWITCH: also div v_a and |curl v_a| with the base kernel's gradient at the
+    // accepted H_a, in the closure's passes (V: sorted velocities).
     // Every lane of a warp stays in the loop until all of its lanes are done.
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
@@ -125,6 +169,10 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     real b_lo = R(0.0), b_hi = top;
     bool hi_seen = false, done = false, go = active;
     real sw = R(0.0), tq = R(0.0), swh = R(0.0), th = R(0.0);
+#if AV_SWITCH
+    const Vec4 va = active ? V[t] : Vec4{};
+    real sd = R(0.0), c0 = R(0.0), c1 = R(0.0), c2 = R(0.0);
+#endif
     int it_count = 0;
     int cnt = -1;  // list length (-1: none)
     for (int it = 0; it < max_iter; ++it) {
@@ -138,14 +186,31 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
             tq = R(0.0);    // -sum m q^2 g~(q)
             swh = R(0.0);   // sum m w(q), run's kernel
             th = R(0.0);    // sum m (d w(q) + q^2 g(q)), run's kernel
+#if AV_SWITCH
+            sd = R(0.0);    // sum m g~ v_ab . r_ab
+            c0 = R(0.0);    // sum m g~ v_ab x r_ab
+            c1 = R(0.0);
+            c2 = R(0.0);
+#endif
         }
         const real h2 = h * h;
-        auto sums = [&](int, const Vec4& b, real, real, real, real r2) {
+        auto sums = [&](int j, const Vec4& b, real dx0, real dx1, real dx2, real r2) {
             const real q = psqrt(r2) * inv_h;
             const real wb = kernel_w_base(q);
             const real gb = kernel_f_base(q);
             sw += b.w * wb;
             tq -= b.w * q * q * gb;
+#if AV_SWITCH
+            if (r2 != R(0.0)) {
+                real k0, k1, k2;
+                const real vr = pair_curl(va, V[j], dx0, dx1, dx2, k0, k1, k2);
+                const real fm = b.w * gb;
+                sd += fm * vr;
+                c0 += fm * k0;
+                c1 += fm * k1;
+                c2 += fm * k2;
+            }
+#endif
 #if HIGH_ORDER
             const real wh = kernel_w(q);
             const real gh = kernel_f(q);
@@ -210,6 +275,10 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         zeta[i] = 0.0;
         status[i] = 0;
         iters[i] = 0;
+#if AV_SWITCH
+        div[i] = 0.0;
+        curl[i] = 0.0;
+#endif
         return;
     }
     status[i] = done ? 0 : ((!hi_seen && h >= top) ? 1 : 2);
@@ -223,7 +292,13 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     for (int k = 0; k < DIM; ++k)
         norm *= inv_h;
     Hp[i] = (double)h;
-    rho[i] = (double)(swh * norm);
+    const real rh = swh * norm;
+    rho[i] = (double)rh;
+#if AV_SWITCH
+    const real g = norm * inv_h * inv_h / rh;   // sigma / h^(d+2) / rho_a
+    div[i] = (double)(-sd * g);
+    curl[i] = (double)(curl_norm(c0, c1, c2) * g);
+#endif
     zeta[i] = (tq > R(0.0) && done) ? (double)(th / tq) : 0.0;  // 0: H_a not set by rho_a
 }
 #endif

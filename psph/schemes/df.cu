@@ -17,7 +17,8 @@
 // ADAPTIVE (h_mode = adaptive): gather form, the DF sums of a over r < H_a with W(H_a)
 // and S_a = rho_a - m_a W_aa(H_a); AV and AC over r < max(H_a, H_b) with the mean
 // gradient and Hbar (the walk's radius H is the search radius). A particle with no
-// neighbour in its DF sums feels no DF force (S_a = 0).
+// neighbour in its DF sums feels no DF force (S_a = 0). AV_SWITCH: Pi_ab times
+// (s_a + s_b) / 2 (as KD), AS = the sorted switch factors av_s.
 // Thread t: sorted particle t (see common.cuh); results go to ParticleSet index order[t].
 #include "common.cuh"
 
@@ -31,6 +32,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const Vec2* __restrict__ HZ, real sigma, real kd_jump,
                                   real kd_s, const int* __restrict__ lists,
                                   const int* __restrict__ lcount, int K,
+                                  const real* __restrict__ AS,
                                   unsigned char* __restrict__ fallback,
                                   double* __restrict__ dv, double* __restrict__ de,
                                   double* __restrict__ vsig, double* __restrict__ S)
@@ -76,6 +78,9 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     real msum = R(0.0);  // sum (m_b / rho_b) W r^2 / (r^2 + eps_df H^2), for DF_MOMENT
     real heat = R(0.0);
     real vmax = ta.z;
+#if AV_SWITCH
+    const real sw_a = active ? AS[t] : R(0.0);   // switch factor s_a
+#endif
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
         [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
@@ -114,8 +119,11 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
             const real rhobar = R(0.5) * (ta.x + tb.x);
             real h = R(0.0);
 #if USE_AV
-            const real pi_ab = viscosity_pi(vr, r2, R(0.5) * (Ha + Hb), eps, alpha, beta,
-                                            R(0.5) * (ta.z + tb.z), rhobar);
+            real pi_ab = viscosity_pi(vr, r2, R(0.5) * (Ha + Hb), eps, alpha, beta,
+                                      R(0.5) * (ta.z + tb.z), rhobar);
+#if AV_SWITCH
+            pi_ab *= R(0.5) * (sw_a + AS[j]);
+#endif
             const real coef = pb.w * pi_ab * f;
             a0 -= coef * dx0;
             a1 -= coef * dx1;

@@ -56,14 +56,14 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
         H, n, qc, gc, normw, normf, w0, use_av, alpha, beta, eps, use_ac, alpha_tc,
         eps_df, s_floor, moment_norm, gc_av, adaptive, Ha_arr, Hs, sigma,
-        kd_jump, kd_s, dv, de, vsig, S, fallback):
+        kd_jump, kd_s, av_switch, av_s, av_ss, dv, de, vsig, S, fallback):
     """Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
     ``normf`` = sigma / H^(d+2), ``w0`` = W(0); ``gc_av`` is the kernel gradient used
     by the AV and AC terms (the kernel's own, or the positive base kernel CkO2).
     With ``adaptive`` the support radii are ``Ha_arr`` / ``Hs`` (sorted) and H, normw,
     normf, w0 are unused (module doc). Fallback to the KD form per particle (module
     doc): ``kd_jump`` (pressure ratio, 0: off) and ``kd_s`` (S_a / rho_a, 0: off);
-    ``fallback[i]`` = 1 where it was used."""
+    ``fallback[i]`` = 1 where it was used. ``av_switch``: Pi_ab (s_a + s_b) / 2 (as KD)."""
     dim = x.shape[1]
     H2 = H * H
     inv_H = 1.0 / H
@@ -141,6 +141,8 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                     if use_av:
                         pi_ab = viscosity_pi(vr, r2, 0.5 * (Ha + Hb), eps, alpha, beta,
                                              0.5 * (c[i] + cs[j]), rhobar)
+                        if av_switch:
+                            pi_ab *= 0.5 * (av_s[i] + av_ss[j])
                         coef = ms[j] * pi_ab * f
                         a0 -= coef * dx0
                         a1 -= coef * dx1

@@ -24,12 +24,14 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const Vec2* __restrict__ HZ, real sigma,
                                   const int* __restrict__ lists,
                                   const int* __restrict__ lcount, int K,
+                                  const real* __restrict__ AS,
                                   double* __restrict__ dv, double* __restrict__ de,
                                   double* __restrict__ vsig)
 {
     // Fill dv, de and the signal speed vsig of owned FLUID particles (0 for FROZEN).
     // ``normf`` = sigma / H^(d+2). With OWN_AV the AV and AC terms use the kernel
-    // gradient kernel_f_av (the positive base kernel CkO2). Adaptive: the neighbour
+    // gradient kernel_f_av (the positive base kernel CkO2). AV_SWITCH: Pi_ab times
+    // (s_a + s_b) / 2, AS = the sorted switch factors av_s. Adaptive: the neighbour
     // lists of density_adaptive where complete (K > 0, see common.cuh). No early
     // return: every lane of a warp takes part in the neighbour walk.
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
@@ -48,6 +50,9 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     real work_p = R(0.0);   // sum_b m_b v_ab . grad W
     real heat = R(0.0);     // AV and AC heating
     real vmax = ta.z;
+#if AV_SWITCH
+    const real sw_a = active ? AS[t] : R(0.0);   // switch factor s_a
+#endif
 #if ADAPTIVE
     const Vec2 hza = active ? HZ[t] : Vec2{R(1.0), R(0.0)};
     const real Ha = hza.x;
@@ -91,6 +96,9 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
 #if USE_AV
             pi_ab = viscosity_pi(vr, r2, R(0.5) * (Ha + Hb), eps, alpha, beta,
                                  R(0.5) * (ta.z + tb.z), rhobar);
+#if AV_SWITCH
+            pi_ab *= R(0.5) * (sw_a + AS[j]);
+#endif
 #endif
             const real coef = pb.w * (pa_rho2 * f + tb.w * fb_ + pi_ab * fa);
 #else
@@ -99,6 +107,9 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
             real pi_ab = R(0.0);
 #if USE_AV
             pi_ab = viscosity_pi(vr, r2, H, eps, alpha, beta, R(0.5) * (ta.z + tb.z), rhobar);
+#if AV_SWITCH
+            pi_ab *= R(0.5) * (sw_a + AS[j]);
+#endif
 #endif
 #if OWN_AV
             const real fa = kernel_f_av(r * inv_H) * normf;

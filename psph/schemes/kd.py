@@ -37,13 +37,15 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
         H, n, gc, normf, use_av, alpha, beta, eps, use_ac, alpha_tc, gc_av, own_av,
         adaptive, Ha_arr, zeta, Hs, zetas, sigma, gcb, high_order,
-        dv, de, vsig):
+        av_switch, av_s, av_ss, dv, de, vsig):
     """Fill dv, de and the signal speed vsig of owned FLUID particles (0 for FROZEN).
     ``normf`` = sigma / H^(d+2). With ``own_av`` the AV and AC terms use the kernel
     gradient of ``gc_av`` (the positive base kernel CkO2) instead of the kernel's own.
     With ``adaptive`` the support radii are ``Ha_arr`` (ParticleSet order) and ``Hs``
     (sorted), with grad-h factors ``zeta`` / ``zetas`` and base-kernel gradient ``gcb``
-    (module doc); H, normf are then unused."""
+    (module doc); H, normf are then unused. With ``av_switch`` the pair's viscosity is
+    Pi_ab (s_a + s_b) / 2, s = ``av_s`` (ParticleSet order) / ``av_ss`` (sorted), the
+    switch factors of :func:`psph.schemes.common.balsara_switch`."""
     dim = x.shape[1]
     H2 = H * H
     inv_H = 1.0 / H
@@ -92,6 +94,8 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
                     if use_av:
                         pi_ab = viscosity_pi(vr, r2, 0.5 * (Ha + Hb), eps, alpha, beta,
                                              0.5 * (c[i] + cs[j]), rhobar)
+                        if av_switch:
+                            pi_ab *= 0.5 * (av_s[i] + av_ss[j])
                     coef = ms[j] * (pa_rho2 * f + ps[j] / (rhos[j] * rhos[j]) * fb_ + pi_ab * fa)
                 else:
                     if r2 >= H2 or r2 == 0.0:
@@ -102,6 +106,8 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
                     pi_ab = 0.0
                     if use_av:
                         pi_ab = viscosity_pi(vr, r2, H, eps, alpha, beta, 0.5 * (c[i] + cs[j]), rhobar)
+                        if av_switch:
+                            pi_ab *= 0.5 * (av_s[i] + av_ss[j])
                     fa = f
                     if own_av:
                         fa = kernel_f(r * inv_H, n, gc_av) * normf
