@@ -3,7 +3,7 @@ sequence of resolutions with H/dx fixed.
 
     python tools/convergence.py [--levels 128,256,512,1024] [--h-over-dx 40]
         [--amplitude 1e-6] [--kernels C2O2,...] [--schemes KD,DF] [--h-modes fixed,adaptive]
-        [--csv docs/convergence.csv] [--md docs/convergence.md]
+        [--csv docs/convergence.csv] [--md docs/convergence.md] [--set KEY=VALUE ...]
 
 Scene ``sound_wave`` (psph/scenes/wave.py), one period, fixed dt = dt_courant dx / c0.
 The error is err_rel_v: L1(v - v_exact) relative to the L1 norm of the wave's velocity.
@@ -24,7 +24,9 @@ says so. Adaptive runs take n_ngb = 2 h_over_dx (1D: the neighbours within H of 
 particle at the fixed-H spacing).
 
 The markdown table is rendered from the CSV by ``tools/tables.py`` (the one tool that
-writes every published table); the CSV is resumable (rows present are not rerun).
+writes every published table); the CSV is resumable (rows present are not rerun). ``--set`` adds config values to every
+run (e.g. ``--set av=true --set av_switch=balsara``); they are not part of the resume key,
+so give such a study its own ``--csv`` (and ``--md``).
 """
 from __future__ import annotations
 
@@ -120,7 +122,11 @@ def main(argv=None):
     ap.add_argument("--h-modes", default=None, help="default: every h_mode the config declares")
     ap.add_argument("--csv", default=str(ROOT / "docs" / "convergence.csv"))
     ap.add_argument("--md", default=str(ROOT / "docs" / "convergence.md"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config value for every run (repeatable)")
     args = ap.parse_args(argv)
+    from psph.config import parse_set
+    extra = parse_set(args.set)
     levels = [int(x) for x in args.levels.split(",")]
     modes = args.h_modes.split(",") if args.h_modes else h_modes_available(args.scene)
     done = {key(r) for r in read_csv(args.csv)}
@@ -137,7 +143,7 @@ def main(argv=None):
                         if k in done:
                             continue
                         r = run_one(args.scene, scheme, kernel, mode, n, args.h_over_dx,
-                                    args.amplitude, args.dt_courant)
+                                    args.amplitude, args.dt_courant, extra)
                         w.writerow(r)
                         f.flush()
                         print(f"{scheme} {kernel} {mode} n={n}: {r['status'][:60]} "
