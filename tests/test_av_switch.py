@@ -295,3 +295,39 @@ def test_sod_shock_raises_entropy_with_switch():
     assert abs(np.median(A[post]) / A_2 - 1.0) < 0.02
     right = (x > 0.72) & (x < 1.0) & (ps.kind[:n] == 0)
     assert A[right].min() > 0.99 * A_r
+
+
+@pytest.mark.parametrize("scheme", ["KD", "DF"])
+@pytest.mark.parametrize("h_mode", ["fixed", "adaptive"])
+def test_av_part_scales_with_s(scheme, h_mode, monkeypatch):
+    """With every s_a = 1/4 the AV's part of dv and de (rhs with AV minus without, AC
+    off) is 1/4 of the constant-alpha one: the switch reaches Pi_ab in both schemes and
+    both h_modes (the DF fallback's KD form included: df_kd_jump forces it for some)."""
+    dim = 2
+    ps0 = random_periodic(dim, 300, seed=8)
+    over = dict(kernel="C6O4", scheme=scheme, H=0.16, alpha=1.0, ac=False, df_kd_jump=3.0)
+    if h_mode == "adaptive":
+        over.update(h_mode="adaptive", n_ngb=20.0, h_tol=1e-12, h_iter_max=60)
+        ps0.H[:] = 0.08
+    parts = {}
+    for name, sw, s in (("off", "none", 1.0), ("one", "none", 1.0), ("quarter", "balsara", 0.25)):
+        ps = copy.deepcopy(ps0)
+        cfg = make_cfg(av_switch=sw, av=name != "off", **over)
+        b = CPUBackend(get_kernel(cfg.kernel, dim), cfg)
+        monkeypatch.setattr(b, "av_switch_factor", lambda ps, s=s: ps.av_s.fill(s))
+        dom = Domain(SerialComm(), dim, np.zeros(dim), np.ones(dim), (True,) * dim, 0.16)
+        dom.exchange_halos(ps)
+        b.neighbours(ps, 0.16, 0.0) if h_mode == "adaptive" else b.neighbours(ps)
+        b.density(ps)
+        b.eos(ps)
+        b.av_switch_factor(ps)
+        dom.update_halos(ps, ("rho", "p", "c", "H", "zeta", "av_s"))
+        diag = b.rhs(ps)
+        parts[name] = (ps.dv[: ps.n_owned].copy(), ps.de[: ps.n_owned].copy())
+        if scheme == "DF":
+            assert 0 < diag["fallback"].sum() < ps.n_owned
+    for k in (0, 1):
+        full = parts["one"][k] - parts["off"][k]
+        quarter = parts["quarter"][k] - parts["off"][k]
+        assert np.abs(full).max() > 0
+        np.testing.assert_allclose(quarter, 0.25 * full, rtol=0, atol=1e-9 * np.abs(full).max())
