@@ -136,6 +136,25 @@ def test_ranks_equal_serial_sod(comm, scheme, integrator, h_mode):
 
 
 @pytest.mark.parametrize("h_mode", ["fixed", "adaptive"])
+@pytest.mark.parametrize("scene,scheme", [("sod", "KD"), ("sod", "DF"), ("sphere", "KD")])
+def test_ranks_equal_serial_av_switch(comm, scene, scheme, h_mode):
+    """av_switch = balsara: the switch factor av_s is a halo field (div v, curl v of the
+    density pass need every neighbour, so do the pairs' (s_a + s_b) / 2): any rank count
+    equals one rank to 1e-12, cuts forced to move."""
+    from psph.parallel.comm import SerialComm
+    sets = {"scheme": scheme, "h_mode": h_mode, "rebalance_every": "3",
+            "rebalance_threshold": "1.0", "av_switch": "balsara", "av_switch_eps": "0.1"}
+    if scene == "sod":
+        sets.update(t_end="0.01")
+    else:
+        sets.update(n_particles="3000", t_end="0.05", kernel="C4O2")
+    _, summary, par = run_scene(scene, comm, sets)
+    _, _, ser = run_scene(scene, SerialComm(), sets)
+    assert_same_particles(comm, par, ser)
+    assert any(b["rebalanced"] for b in summary["balance_log"])
+
+
+@pytest.mark.parametrize("h_mode", ["fixed", "adaptive"])
 def test_ranks_equal_serial_sphere(comm, h_mode):
     """The 3D gas sphere (open boundaries, a ball expanding into vacuum) on any rank
     count equals one rank, matched by id, to 1e-12, with cuts forced to move."""
