@@ -132,8 +132,11 @@ RUN_PARAMS = (
           "av_switch_eps c_a / H_a): alpha_ab between alpha_min and alpha; div v and curl "
           "v from the density pass with the base kernel CkO2's gradient)",
           str, choices=("none", "balsara")),
-    nonneg("alpha_min", 0.0, "av_switch: floor of the switched alpha_ab (and beta_ab "
-           "= beta alpha_ab / alpha); at most alpha"),
+    Param("alpha_min", -1.0, "av_switch: floor of the switched alpha_ab (and beta_ab = "
+          "beta alpha_ab / alpha), at most alpha; -1: the scheme's floor, KD 0, DF 0.2 (DF's "
+          "pairing mode needs the AV where the flow is uniform: Sod fails below 0.2)",
+          float, check=lambda v: None if v == -1.0 or v >= 0.0
+          else "allowed: -1 (the scheme's floor) or alpha_min >= 0"),
     positive("av_switch_eps", 1e-4, "av_switch = balsara: eps of the noise term eps c_a / "
              "H_a in the Balsara factor's denominator (H_a: the support radius)"),
     Param("ac", True, "artificial conductivity on/off", bool),
@@ -188,6 +191,21 @@ NGB_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
 #: pure DF): what its figures and the method's tables and columns run with
 METHOD_SETUP = {"h_mode": "fixed", "av_kernel": "same", "c_e": "0", "max_retries": "0",
                 "df_kd_jump": "0", "df_kd_s": "0", "mood": "false", "av_switch": "none"}
+
+
+#: av_switch: the floor of alpha_ab where alpha_min = -1, per scheme. DF needs the AV
+#: where the flow is uniform (its pairing mode grows from the shock's noise: Sod with
+#: balsara fails at t ~ 0.1 with a floor below 0.2; tools/NOTES.md, session 4)
+ALPHA_MIN_SCHEME = {"KD": 0.0, "DF": 0.2}
+
+
+def av_floor(cfg) -> float:
+    """alpha_min of the AV switch, resolved: cfg.alpha_min, or with -1 the scheme's
+    (ALPHA_MIN_SCHEME), at most alpha."""
+    a = cfg.get("alpha_min", 0.0)
+    if a < 0:
+        a = ALPHA_MIN_SCHEME[cfg.scheme]
+    return min(a, cfg.alpha)
 
 
 def eta_d(cfg, dim) -> float:
@@ -296,7 +314,7 @@ def resolve(scene_cls, toml_values=None, set_values=None) -> Config:
     cfg = Config(values)
     if not cfg.H > 0:
         raise ConfigError(f"H={cfg.H!r} is out of range; allowed: H > 0")
-    if cfg.get("av_switch", "none") != "none" and cfg.alpha_min > cfg.alpha:
+    if cfg.get("av_switch", "none") != "none" and cfg.alpha_min >= 0 and cfg.alpha_min > cfg.alpha:
         raise ConfigError(f"alpha_min={cfg.alpha_min!r} is out of range; allowed: "
                           f"0 <= alpha_min <= alpha (alpha = {cfg.alpha!r})")
     if cfg.h_mode == "adaptive":

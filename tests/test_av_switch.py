@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from psph.backends.cpu import CPUBackend
-from psph.config import METHOD_SETUP, ConfigError, resolve
+from psph.config import METHOD_SETUP, ConfigError, av_floor, resolve
 from psph.driver import Simulation
 from psph.kernels import get_kernel
 from psph.parallel.comm import SerialComm
@@ -191,6 +191,7 @@ def test_method_setup_and_default_are_none():
     assert METHOD_SETUP["av_switch"] == "none"
     cfg = resolve(get_scene("sod"), {}, dict(METHOD_SETUP))
     assert cfg.av_switch == "none"
+    assert resolve(get_scene("sod"), {}, {}).av_switch == "none"
     with pytest.raises(ConfigError, match="alpha_min"):
         resolve(get_scene("sod"), {}, {"av_switch": "balsara", "alpha": "0.5",
                                        "alpha_min": "0.6"})
@@ -331,3 +332,24 @@ def test_av_part_scales_with_s(scheme, h_mode, monkeypatch):
         quarter = parts["quarter"][k] - parts["off"][k]
         assert np.abs(full).max() > 0
         np.testing.assert_allclose(quarter, 0.25 * full, rtol=0, atol=1e-9 * np.abs(full).max())
+
+
+@pytest.mark.parametrize("scheme,floor", [("KD", 0.0), ("DF", 0.2)])
+def test_scheme_floor(scheme, floor):
+    """alpha_min = -1 (the default): the scheme's floor, KD 0 and DF 0.2 (DF's pairing
+    mode needs the AV in uniform flow); an explicit value wins; s_a >= floor / alpha."""
+    cls = get_scene("sod")
+    cfg = resolve(cls, {}, {"scheme": scheme, "av_switch": "balsara"})
+    assert cfg.alpha_min == -1.0 and av_floor(cfg) == floor
+    assert av_floor(resolve(cls, {}, {"scheme": scheme, "av_switch": "balsara",
+                                      "alpha_min": "0.05"})) == 0.05
+    ps = random_periodic(2, 300, seed=4)
+    evaluate(ps, make_cfg(kernel="C4O4", scheme=scheme, H=0.16, av_switch="balsara",
+                          av_switch_eps=1e-2), box=(np.zeros(2), np.ones(2)),
+             periodic=(True, True))
+    s = ps.av_s[: ps.n_owned]
+    assert s.min() >= floor / 0.5
+    if floor > 0:
+        assert (s == floor / 0.5).any()  # some particles sit at the floor
+    else:
+        assert s.min() < 0.2  # switched well below what DF's floor allows

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..config import eta_d
+from ..config import av_floor, eta_d
 from ..kernels import get_kernel
 from ..schemes import SCHEMES
 from ..schemes.common import pair_r2
@@ -267,7 +267,7 @@ def balsara_av_s(xp, backend, ps, switch) -> None:
     curl arrays of the owned particles): the Balsara factor of the fluid particles, 1
     for FROZEN ones. One function, so both backends form it with the same operations."""
     cfg, n = backend.cfg, ps.n_owned
-    s_min = cfg.alpha_min / cfg.alpha if cfg.alpha > 0 else 0.0
+    s_min = av_floor(cfg) / cfg.alpha if cfg.alpha > 0 else 0.0
     H = ps.H[:n] if backend.adaptive else backend.H
     s = xp.empty(n)
     switch(xp, backend.div[:n], backend.curl[:n], xp.asarray(ps.c[:n]),
