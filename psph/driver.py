@@ -147,6 +147,10 @@ class Simulation:
         if restart is None:
             with self.timers("setup"):
                 self.evaluate(migrate=True)
+                if self.mood_on:  # a priori marks of the initial state (a shock): base pass from step 1 on
+                    self._mood_carry_f = self._mood_apriori()
+                    if len(self._mood_carry_f):
+                        self._mood_restart(self._mood_carry, self._mood_carry_f)
             self.totals0 = self.totals()
 
     def _initial_particles(self):
@@ -234,6 +238,8 @@ class Simulation:
                         "energy": t0["energy"]}
         if isinstance(attrs.get("mood_carry"), str):  # the marks the next step starts with
             self._mood_carry = np.asarray(json.loads(attrs["mood_carry"]), np.int64)
+        if isinstance(attrs.get("mood_carry_f"), str):  # and the a priori marks
+            self._mood_carry_f = np.asarray(json.loads(attrs["mood_carry_f"]), np.int64)
         cuts = attrs.get("cuts")
         if cuts is not None and int(attrs.get("n_ranks", 0)) == self.comm.size:
             self.domain.set_cuts(np.asarray(cuts, float))
@@ -497,11 +503,14 @@ class Simulation:
         self._mood_cur = None
         self._mood_bounds_at = (None, None)
         self._mood_carry = np.zeros(0, np.int64)  # ids marked by the last step's check
+        self._mood_carry_f = np.zeros(0, np.int64)  # ids marked a priori for the next step
+        self._mood_dens = None      # ids whose density comes from the base pass too
         self._mood_rho_ho = None  # the run's kernel's density where the step mixed in the base
         self.mood_count = 0         # fluid particle-steps recomputed with the base pass
         self.mood_evals = 0         # fluid particle-steps
-        self.mood_redone = 0        # steps redone (at least one particle marked)
-        self.mood_why = {"invalid": 0, "bounds": 0, "S": 0}
+        self.mood_redone = 0        # steps redone (a check marked new particles)
+        self.mood_marked_steps = 0  # steps with at least one particle marked
+        self.mood_why = {"invalid": 0, "bounds": 0, "S": 0, "shock": 0, "pair": 0}
         want = bool(cfg.get("mood", False))
         # one process, CPU backend only: under MPI its redo decisions are not yet
         # collective (a run on 2 ranks hung), so it is off there, said in the log
@@ -518,9 +527,10 @@ class Simulation:
             kd = SCHEMES["KD"]
             self.base_halo_fields = kd.HALO_FIELDS_ADAPTIVE if self.adaptive else kd.HALO_FIELDS
 
-    def _mood_carry_json(self) -> str:
-        """Collective: the ids every rank's last step kept marked (for a restart)."""
-        ids = self.comm.allgather(to_host(self._mood_carry).tolist())
+    def _mood_carry_json(self, carry) -> str:
+        """Collective: the ids every rank's last step kept marked (``carry``, for a
+        restart)."""
+        ids = self.comm.allgather(to_host(carry).tolist())
         return json.dumps(sorted(int(i) for part in ids for i in part))
 
     def _mood_bounds(self):
@@ -559,7 +569,9 @@ class Simulation:
         # decides anew which stay
         marked = self._mood_carry
         for npass in range(cfg.mood_passes + 1):
-            self._mood_mask = marked if len(marked) else None
+            force = np.union1d(marked, self._mood_carry_f)  # a priori marks: the force only
+            self._mood_mask = force if len(force) else None
+            self._mood_dens = marked
             self._mood_collect = []
             self._mood_rho_ho = None
             broken = False
@@ -571,7 +583,7 @@ class Simulation:
                 broken = f"step {self.step_no} (t = {self.t:.6g}): {exc}"
             finally:
                 collected, self._mood_collect = self._mood_collect, None
-                self._mood_mask = self._mood_cur = None
+                self._mood_mask = self._mood_cur = self._mood_dens = None
             if broken:
                 trouble = (np.unique(np.concatenate([c[0] for c in collected])) if collected
                            else np.zeros(0, np.int64))
@@ -585,27 +597,63 @@ class Simulation:
                 break
             marked = np.union1d(marked, new)
             self._restore_state(saved)
-            self._mood_restart(marked)
+            self._mood_restart(marked, np.union1d(marked, self._mood_carry_f))
+        self._mood_carry_f = self._mood_apriori()
+        force = np.union1d(marked, force)
         fl = self.ps.kind[: self.ps.n_owned] == FLUID
         self.mood_evals += int(fl.sum())
-        self.mood_count += int(len(marked))
-        self.mood_redone += int(comm.allreduce(int(len(marked))) > 0)
+        self.mood_count += int(len(force))
+        self.mood_marked_steps += int(comm.allreduce(int(len(force))) > 0)
+        self.mood_redone += int(npass > 0)
         msgs = [m for m in comm.allgather(collected[0][1] if collected else None) if m]
         if msgs:
             raise SimulationFailure(msgs[0])
         self._check_dt()
 
-    def _mood_restart(self, marked) -> None:
-        """After a restore: evaluate the start state again with the marked particles
-        from the base pass, so that the redone step's first kick and drift use their
-        base right-hand side too (the step keeps its dt)."""
+    def _mood_restart(self, marked, force) -> None:
+        """After a restore: evaluate the start state again with the particles ``force``
+        taking the base pass's right-hand side and ``marked`` (a subset) its density
+        too, so that the redone step's first kick and drift use them (the step keeps
+        its dt)."""
         dt_next = self.dt_next
-        self._mood_mask, self._mood_collect = marked, []
+        self._mood_mask, self._mood_dens, self._mood_collect = force, marked, []
         try:
             self.evaluate(migrate=True)
         finally:
-            self._mood_mask = self._mood_cur = self._mood_collect = None
+            self._mood_mask = self._mood_cur = self._mood_collect = self._mood_dens = None
         self.dt_next = dt_next
+
+    def _mood_apriori(self):
+        """Ids of the owned fluid particles marked a priori for the next step, on the last
+        evaluation's grid (its evaluations take the base pass's force there from its
+        start, no redo): a shock within the support (mood_shock: a neighbour approaching
+        faster than mood_shock min(c_a, c_b); grown by mood_grow supports), or a
+        neighbour nearer than mood_pair (m_a / rho_a)^(1/d) (particles pairing or
+        crossing: DF's pressure force, a difference of p, does not push apart two
+        particles of equal pressure, the base KD pass does; not grown). Empty where
+        both are off or the grid is gone."""
+        cfg, ps, n = self.cfg, self.ps, self.ps.n_owned
+        g = getattr(self.backend, "grid", None)
+        shock, pair = cfg.get("mood_shock", 0), cfg.get("mood_pair", 0)
+        if not (shock > 0 or pair > 0) or g is None or len(g.order) != ps.n:
+            return np.zeros(0, np.int64)
+        from .robust import grow_marks, nearest_distance, shock_marks
+        fl = ps.kind[:n] == FLUID
+        ids = np.zeros(0, np.int64)
+        if shock > 0:  # grown: the whole shock, which the AV spreads over a support or two
+            s = fl & shock_marks(ps, g, shock)
+            if s.any():
+                self.mood_why["shock"] += 1
+                ids = ps.id[:n][s]
+                for _ in range(cfg.mood_grow):
+                    ids = np.union1d(ids, ps.id[:n][fl & grow_marks(ps, g, ids)])
+        if pair > 0:  # both particles of a close pair, not grown
+            spacing = (ps.m[:n] / ps.rho[:n]) ** (1.0 / ps.dim)
+            s = fl & (nearest_distance(ps, g) < pair * spacing)
+            if s.any():
+                self.mood_why["pair"] += 1
+                ids = np.union1d(ids, ps.id[:n][s])
+        return ids
 
     def _mood_troubled(self, collected, bounds):
         """Ids of the owned fluid particles the step should recompute (see _mood_step)."""
@@ -643,43 +691,43 @@ class Simulation:
         return ids
 
     def _mood_density(self) -> None:
-        """Called from _check_state in a step that recomputes some particles: the base
-        pass's density (and zeta) for all, kept for those particles, then the EOS."""
+        """Called from _check_state in a step that recomputes some particles: for those
+        whose density the base pass gives too (``_mood_dens``: marked by a check), the
+        base pass's density (and zeta), then the EOS; particles marked a priori keep
+        the run's density (one density, hence one pressure, per particle at a shock or
+        contact whichever pass gives its force)."""
         ps, n = self.ps, self.ps.n_owned
-        mask = np.isin(ps.id[:n], self._mood_mask)
-        if not mask.any():
+        force = np.isin(ps.id[:n], self._mood_mask)
+        if not force.any():
             self._mood_cur = None
             return
-        bb = self.base_backend
+        self._mood_cur = force
+        bb = self.base_backend  # the run's grid (and, adaptive, its search radius and bracket)
         bb.grid, bb.h_search = self.backend.grid, getattr(self.backend, "h_search", None)
         bb.grow = getattr(self.backend, "grow", 0.0)
+        dens = np.isin(ps.id[:n], self._mood_dens) if self._mood_dens is not None else force
+        if not dens.any():
+            return
         keep = {k: getattr(ps, k)[:n].copy() for k in ("rho", "H", "zeta")}
         bb.density(ps)
         base = {k: getattr(ps, k)[:n].copy() for k in ("rho", "zeta")}
         self._mood_rho_ho = keep["rho"]
         ps.H[:n] = keep["H"]  # the same closure (kernel CkO2): equal to h_tol; keep the run's
         for k in ("rho", "zeta"):
-            getattr(ps, k)[:n] = np.where(mask, base[k], keep[k])
+            getattr(ps, k)[:n] = np.where(dens, base[k], keep[k])
         self.backend.eos(ps)
-        self._mood_cur = (mask, base)
 
     def _mood_rhs(self, diag):
         """Called from _check_rhs: the base pass's right-hand side (KD, kernel CkO2, on
-        the base density of every particle) for the recomputed particles."""
+        each particle's density of this evaluation: the base pass's where _mood_density
+        gave it, the run's elsewhere) for the recomputed particles."""
         if self._mood_cur is None:
             return diag
-        mask, base = self._mood_cur
+        mask = self._mood_cur
         ps, n = self.ps, self.ps.n_owned
-        mixed = {k: getattr(ps, k)[:n].copy() for k in ("rho", "p", "c", "zeta")}
         dv, de = ps.dv[:n].copy(), ps.de[:n].copy()
-        for k in ("rho", "zeta"):
-            getattr(ps, k)[:n] = base[k]
-        self.backend.eos(ps)
         self.domain.update_halos(ps, self.base_halo_fields)
         db = self.base_backend.rhs(ps)
-        for k, a in mixed.items():
-            getattr(ps, k)[:n] = a
-        self.domain.update_halos(ps, self.base_halo_fields)
         ps.dv[:n] = np.where(mask[:, None], ps.dv[:n], dv)
         ps.de[:n] = np.where(mask, ps.de[:n], de)
         diag = dict(diag)
@@ -693,7 +741,8 @@ class Simulation:
         c = self.comm
         return {"mood_fraction": c.allreduce(self.mood_count) / max(c.allreduce(self.mood_evals), 1),
                 "mood_particle_steps": c.allreduce(self.mood_count),
-                "mood_steps_redone": c.allreduce(self.mood_redone),
+                "mood_steps_redone": self.mood_redone,
+                "mood_steps_marked": self.mood_marked_steps,
                 "mood_marks": dict(self.mood_why)}
 
     def _save_state(self):
@@ -838,7 +887,8 @@ class Simulation:
                 "config": dict(self.cfg), "reason": reason, "snap_no": self.snap_no,
                 "dt_next": self.dt_next, "next_snap_t": self.next_snap_t,
                 "cuts": np.asarray(self.domain.cuts, float),
-                "mood_carry": self._mood_carry_json(),
+                "mood_carry": self._mood_carry_json(self._mood_carry),
+                "mood_carry_f": self._mood_carry_json(self._mood_carry_f),
                 "totals0": json.dumps({"mass": t0["mass"], "momentum": to_host(t0["momentum"]).tolist(),
                                        "energy": t0["energy"]})})
         self.log(f"snapshot {w.path.name} ({reason}): {w.n_total} particles, mode {w.mode}, "

@@ -80,3 +80,68 @@ def grow_marks(ps, grid, marked_ids):
     _grow(n, ps.x, grid.sorted(ps.x), grid.lo, grid.hi, np.ascontiguousarray(ps.H[:n]),
           np.ascontiguousarray(marked[grid.order]), out)
     return out
+
+
+
+
+@njit(parallel=True, cache=True)
+def _shock(n_owned, x, v, c, xs, vs, cs, lo, hi, Ha, mach, out):
+    dim = x.shape[1]
+    for i in prange(n_owned):
+        H2 = Ha[i] * Ha[i]
+        hit = False
+        for k in range(lo.shape[1]):
+            for j in range(lo[i, k], hi[i, k]):
+                r2 = pair_r2(x, i, xs, j)
+                if r2 >= H2 or r2 == 0.0:
+                    continue
+                vr = 0.0
+                for a in range(dim):
+                    vr += (v[i, a] - vs[j, a]) * (x[i, a] - xs[j, a])
+                # approaching faster than mach x the smaller sound speed:
+                # -v_ab . r_ab / r > mach min(c_a, c_b), squared (vr < 0)
+                cm = mach * min(c[i], cs[j])
+                if vr < 0.0 and vr * vr > cm * cm * r2:
+                    hit = True
+                    break
+            if hit:
+                break
+        out[i] = hit
+
+
+def shock_marks(ps, grid, mach):
+    """Boolean over the owned particles: a shock within the support radius, i.e. some
+    neighbour b (r_ab < H_a, on ``grid``, halos included) approaches faster than
+    ``mach`` times the smaller of the two sound speeds, -v_ab . r_ab / r_ab > mach
+    min(c_a, c_b) (supersonic convergence across one support: a shock whose velocity
+    jump exceeds the pre-shock sound speed there, Mach > 1.77 for gamma = 1.4 if the
+    whole jump lies within the support; not a contact or a rarefaction)."""
+    n = ps.n_owned
+    out = np.zeros(n, np.bool_)
+    _shock(n, ps.x, ps.v, ps.c, grid.sorted(ps.x), grid.sorted(ps.v), grid.sorted(ps.c),
+           grid.lo, grid.hi, np.ascontiguousarray(ps.H[:n]), float(mach), out)
+    return out
+
+
+@njit(parallel=True, cache=True)
+def _nearest(n_owned, x, xs, me, lo, hi, Ha, out):
+    for i in prange(n_owned):
+        best = Ha[i] * Ha[i]
+        for k in range(lo.shape[1]):
+            for j in range(lo[i, k], hi[i, k]):
+                if j == me[i]:
+                    continue
+                r2 = pair_r2(x, i, xs, j)
+                if r2 < best:
+                    best = r2
+        out[i] = np.sqrt(best)
+
+
+def nearest_distance(ps, grid):
+    """Distance from each owned particle to its nearest other particle (owned or halo,
+    on ``grid``), at most its support radius H_a (none nearer)."""
+    n = ps.n_owned
+    out = np.empty(n)
+    _nearest(n, ps.x, grid.sorted(ps.x), grid.me, grid.lo, grid.hi,
+             np.ascontiguousarray(ps.H[:n]), out)
+    return out

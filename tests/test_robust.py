@@ -9,7 +9,7 @@ from psph.backends.cpu import build_grid
 from psph.config import METHOD_SETUP, resolve
 from psph.driver import Simulation, SimulationFailure
 from psph.particles import FLUID, ParticleSet
-from psph.robust import local_minmax, outside_bounds
+from psph.robust import local_minmax, nearest_distance, outside_bounds, shock_marks
 from psph.scenes import get_scene
 
 
@@ -76,11 +76,12 @@ def test_marked_particles_take_the_base_pass(scheme, h_mode):
 
 
 def test_nothing_marked_is_bit_identical():
-    """mood on with no criterion that can fire (no bounds, no S_a test) takes the same
-    steps as mood off, to the bit: the hooks do nothing where nothing is marked."""
+    """mood on with no criterion that can fire (no bounds, no S_a test, no a priori
+    marks) takes the same steps as mood off, to the bit: the hooks do nothing where
+    nothing is marked."""
     sets = dict(n_sph=400, dt=4e-4, t_end=0.02)
     a = make("sod", mood="false", **sets)
-    b = make("sod", mood="true", mood_tol=0, mood_s=0, **sets)
+    b = make("sod", mood="true", mood_tol=0, mood_s=0, mood_shock=0, mood_pair=0, **sets)
     sa, sb = a.run(), b.run()
     assert sb["mood_fraction"] == 0.0 and sa["mood_fraction"] is None
     n = a.ps.n_owned
@@ -101,6 +102,90 @@ def test_mood_rescues_the_strong_shock_c4o6():
     sets = dict(kernel="C4O6", scheme="KD", t_end=0.006)
     with pytest.raises(SimulationFailure, match="time step fell"):
         make("strong_shock", mood="false", **sets).run()
-    s = make("strong_shock", mood="true", **sets).run()
+    # the a posteriori criteria alone (the a priori shock marks take 15 % of the
+    # particle-steps here: the whole shocked shell)
+    s = make("strong_shock", mood="true", mood_shock=0, mood_pair=0, **sets).run()
     assert s["failed"] is None and s["t"] == pytest.approx(0.006)
     assert 0 < s["mood_fraction"] < 0.05 and s["mood_steps_redone"] > 0
+
+
+def test_shock_marks_and_nearest_distance_match_brute_force():
+    """The a priori criteria (``_mood_apriori``): a neighbour within H_a approaching
+    faster than mach min(c_a, c_b), and the distance to the nearest other particle
+    (capped at H_a), against an all-pairs loop."""
+    rng = np.random.default_rng(5)
+    n = 300
+    x = rng.uniform(0, 1, (n, 2))
+    H = rng.uniform(0.05, 0.15, n)
+    v = rng.normal(0, 1, (n, 2))
+    c = rng.uniform(0.5, 2, n)
+    ps = ParticleSet(2, x=x, v=v, m=np.ones(n), e=np.ones(n), rho=np.ones(n), c=c, H=H)
+    g = build_grid(ps.x, ps.n_owned, H.max())
+    d = x[:, None, :] - x[None, :, :]
+    r = np.sqrt((d ** 2).sum(-1))
+    vr = ((v[:, None, :] - v[None, :, :]) * d).sum(-1)
+    within = (r < H[:, None]) & (r > 0)
+    cm = np.minimum(c[:, None], c[None, :])
+    for mach in (0.5, 1.0, 2.0):
+        ref = (within & (vr < 0) & (-vr > mach * cm * r)).any(axis=1)
+        assert np.array_equal(shock_marks(ps, g, mach), ref)
+        assert 0 < ref.sum() < n  # both outcomes occur
+    ref = np.minimum(np.where(r > 0, r, np.inf).min(axis=1), H)
+    assert np.allclose(nearest_distance(ps, g), ref, rtol=1e-14, atol=0)
+
+
+def test_apriori_marks_take_the_base_force_on_the_run_density():
+    """A particle marked a priori (``_mood_mask`` without ``_mood_dens``) keeps the run's
+    C4O4 density and takes the base pass's force (KD, C4O2) on that state."""
+    sim = make("sod", kernel="C4O4", scheme="DF", n_sph=400, dt=4e-4, h_mode="fixed")
+    for _ in range(5):
+        sim.step(sim.dt_next)
+    ps, n = sim.ps, sim.ps.n_owned
+    fl = ps.kind[:n] == FLUID
+    sim.evaluate(migrate=True)
+    rho_ho, dv_ho = ps.rho[:n].copy(), ps.dv[:n].copy()
+    sim._mood_mask, sim._mood_dens = ps.id[:n].copy(), np.zeros(0, np.int64)
+    sim.evaluate(migrate=True)
+    sim._mood_mask = sim._mood_cur = sim._mood_dens = None
+    assert np.array_equal(ps.rho[:n], rho_ho)
+    dv, de = ps.dv[:n].copy(), ps.de[:n].copy()
+    sim.base_backend.rhs(ps)  # the base pass on the same state and grid
+    assert np.array_equal(dv[fl], ps.dv[:n][fl]) and np.array_equal(de[fl], ps.de[:n][fl])
+    assert not np.allclose(dv[fl], dv_ho[fl], rtol=1e-6, atol=0)
+
+
+def test_shu_osher_sharp_jump_df_c4o4_runs_without_redos():
+    """DF C4O4 at Shu-Osher's sharp Mach-3 jump: without the fallback the particle at the
+    jump heats, is pushed through the light gas and the run stops (e < 0) at t = 0.015;
+    with psph's defaults the shock (supersonic convergence) and the crossing particles
+    take the base pass a priori, no step is redone."""
+    sets = dict(scheme="DF", kernel="C4O4", jump_width=0, t_end=0.03)
+    with pytest.raises(SimulationFailure):
+        make("shu_osher", mood="false", max_retries=0, **sets).run()
+    s = make("shu_osher", **sets).run()
+    assert s["failed"] is None and s["t"] == pytest.approx(0.03)
+    assert s["mood_steps_redone"] == 0 and 0 < s["mood_fraction"] < 0.02
+    assert s["mood_marks"]["shock"] > 0
+
+
+def test_noh_df_c4o2_reaches_the_end():
+    """Planar Noh, DF C4O2: without the a priori marks the gas at the wall pairs up
+    (four particles at x0 exactly, others crossing: DF's force, a difference of p,
+    does not separate them) and the step collapses at t = 0.37; with them it runs to
+    t = 0.6 within the suite's bound."""
+    sets = dict(scheme="DF", kernel="C4O2")
+    with pytest.raises(SimulationFailure, match="time step fell"):
+        make("noh", mood_shock=0, mood_pair=0, **sets).run()
+    s = make("noh", **sets).run()
+    assert s["failed"] is None and s["metrics"]["L1_rho"] < 0.25
+    assert s["mood_marks"]["pair"] > 0
+
+
+def test_double_rarefaction_df_keeps_the_near_vacuum():
+    """Toro's 123 problem, DF C4O4: with the fixed H the innermost particles lose
+    their neighbours and coast on (a gap of more than 4 exact spacings); the scene's
+    default h_mode = adaptive keeps them (DF's near-vacuum gap below 2 spacings)."""
+    s = make("double_rarefaction", scheme="DF", kernel="C4O4", h_mode="fixed").run()
+    assert s["metrics"]["gap_rel"] > 4
+    s = make("double_rarefaction", scheme="DF", kernel="C4O4").run()
+    assert s["failed"] is None and s["metrics"]["gap_rel"] < 2

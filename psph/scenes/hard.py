@@ -191,7 +191,14 @@ class DoubleRarefaction(RiemannTube):
     ~1 s on one loaded core)."""
     name = "double_rarefaction"
     summary = "double rarefaction, the 123 problem (Toro test 2, near vacuum), 1D, exact"
-    defaults = {"H": 0.02, "t_end": 0.15, "dt": 1e-3, "dt_mode": "courant", "cfl": 0.3}
+    # h_mode = adaptive: the density falls 46-fold to rho*, where equal-mass particles
+    # lie 1.14 H apart at the fixed H = 0.02: a support holds about one particle, so the
+    # innermost particles lose their neighbours, feel no force and coast on (DF C4O4:
+    # a gap of 5.5 exact spacings; KD's free-surface force holds them at 2.2). With
+    # H_a = eta m / rho_a each keeps n_ngb neighbours (DF 0.82, KD 1.0; tools/NOTES.md,
+    # "Robustness, session 4"); the method's setup pins h_mode = fixed.
+    defaults = {"H": 0.02, "t_end": 0.15, "dt": 1e-3, "dt_mode": "courant", "cfl": 0.3,
+                "h_mode": "adaptive"}
     params = _riemann_params(1.0, -2.0, 0.4, 1.0, 2.0, 0.4, 2000, 1.4)
 
     def extra_terms(self, ps, t, window, ref):
