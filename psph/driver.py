@@ -148,8 +148,8 @@ class Simulation:
             with self.timers("setup"):
                 self.evaluate(migrate=True)
                 if self.mood_on:  # a priori marks of the initial state (a shock): base pass from step 1 on
-                    self._mood_carry_f = self._mood_apriori()
-                    if len(self._mood_carry_f):
+                    self._mood_carry_f = self._mood_global(self._mood_apriori())
+                    if self.comm.allreduce(int(len(self._mood_carry_f))):
                         self._mood_restart(self._mood_carry, self._mood_carry_f)
             self.totals0 = self.totals()
 
@@ -271,10 +271,20 @@ class Simulation:
                 except ValueError as exc:  # a periodic box shorter than two halo widths
                     raise SimulationFailure(f"step {self.step_no} (t = {self.t:.6g}): {exc}") from None
             with T("neighbours"):
-                if self.adaptive:  # each H_a may grow to min(grow H_a, width)
-                    b.neighbours(ps, width, self.cfg.h_grow * 2.0 ** widen)
-                else:
-                    b.neighbours(ps)
+                try:
+                    if self.adaptive:  # each H_a may grow to min(grow H_a, width)
+                        b.neighbours(ps, width, self.cfg.h_grow * 2.0 ** widen)
+                    else:
+                        b.neighbours(ps)
+                    astray = None
+                except RuntimeError as exc:  # a grid too large: a particle flung astray
+                    if not self._mood_mpi:
+                        raise
+                    astray = str(exc)
+                if self._mood_mpi:  # a mood step decides on it on every rank alike
+                    msgs = [m for m in self.comm.allgather(astray) if m]
+                    if msgs:
+                        raise RuntimeError(msgs[0])
             with T("density"):
                 st = b.density(ps)
             if st is None or not self._closure_wider(st, width, last=widen == MAX_WIDEN):
@@ -384,7 +394,7 @@ class Simulation:
                                   f"(rho = {float(ps.rho[i]):.6g})")
 
     def _check_rhs(self, diag):
-        if self._mood_mask is not None:
+        if self._mood_mask is not None or self._mood_mpi:
             diag = self._mood_rhs(diag)
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         fluid = ps.kind[:n] == FLUID
@@ -499,6 +509,7 @@ class Simulation:
         KD scheme, on the same config (CPU backend only: the local bounds use its grid)."""
         cfg = self.cfg
         self._mood_mask = None      # ids of the particles the current step recomputes
+        self._mood_mpi = False
         self._mood_collect = None   # a mood step: failed checks are collected here
         self._mood_cur = None
         self._mood_bounds_at = (None, None)
@@ -514,12 +525,13 @@ class Simulation:
         want = bool(cfg.get("mood", False))
         # one process, CPU backend only: under MPI its redo decisions are not yet
         # collective (a run on 2 ranks hung), so it is off there, said in the log
-        self.mood_on = (want and getattr(self.backend, "name", "") == "cpu"
-                        and self.comm.size == 1)
+        self.mood_on = want and getattr(self.backend, "name", "") == "cpu"
+        # under MPI every decision of a mood step is collective (marks of halo particles
+        # come from their owners; a redo, a failure and the base pass's halo updates
+        # are agreed by all ranks)
+        self._mood_mpi = self.mood_on and self.comm.size > 1
         if want and not self.mood_on:
-            why = (f"the {self.backend.name} backend" if self.comm.size == 1
-                   else f"{self.comm.size} MPI ranks")
-            self.log(f"mood: off with {why} (one CPU process only, for now)")
+            self.log(f"mood: off with the {self.backend.name} backend (CPU backend only)")
         if self.mood_on:
             base = cfg.kernel[:3] + "2"
             self.base_backend = make_backend("cpu", get_kernel(base, self.scene.dim),
@@ -531,7 +543,7 @@ class Simulation:
         """Collective: the ids every rank's last step kept marked (``carry``, for a
         restart)."""
         ids = self.comm.allgather(to_host(carry).tolist())
-        return json.dumps(sorted(int(i) for part in ids for i in part))
+        return json.dumps(sorted({int(i) for part in ids for i in part}))
 
     def _mood_bounds(self):
         """(ids, vmin, vmax) of rho and e over each owned particle's neighbourhood at the
@@ -549,6 +561,22 @@ class Simulation:
             bounds = (ps.id[: ps.n_owned].copy(), vmin, vmax)
         self._mood_bounds_at = (self.step_no, bounds)
         return bounds
+
+    def _mood_bounds_here(self, bounds):
+        """``bounds`` (ids, vmin, vmax of the particles owned at the start of the step)
+        with the rows of the particles that migrated to this rank during the step, from
+        the ranks that owned them then (collective under MPI; serial: as they are)."""
+        if not self._mood_mpi:
+            return bounds
+        b_ids, vmin, vmax = bounds
+        n = self.ps.n_owned
+        want = np.setdiff1d(self.ps.id[:n], b_ids)
+        wanted = np.unique(np.concatenate(self.comm.allgather(want)))
+        have = np.isin(b_ids, wanted)
+        parts = self.comm.allgather((b_ids[have], vmin[have], vmax[have]))
+        return (np.concatenate([b_ids] + [p[0] for p in parts]),
+                np.concatenate([vmin] + [p[1] for p in parts]),
+                np.concatenate([vmax] + [p[2] for p in parts]))
 
     def _mood_step(self, dt) -> None:
         """One step with the a posteriori fallback: take it with the run's kernel and
@@ -584,25 +612,30 @@ class Simulation:
             finally:
                 collected, self._mood_collect = self._mood_collect, None
                 self._mood_mask = self._mood_cur = self._mood_dens = None
-            if broken:
+            if broken:  # (on every rank alike: evaluate agrees on a grid failure)
                 trouble = (np.unique(np.concatenate([c[0] for c in collected])) if collected
                            else np.zeros(0, np.int64))
-                if npass == cfg.mood_passes or not len(np.setdiff1d(trouble, marked)):
-                    raise SimulationFailure(collected[0][1] if collected else broken)
+                if (npass == cfg.mood_passes
+                        or not comm.allreduce(int(len(np.setdiff1d(trouble, marked))))):
+                    msgs = [m for m in comm.allgather(collected[0][1] if collected else None) if m]
+                    raise SimulationFailure(msgs[0] if msgs else broken)
             else:
                 trouble = self._mood_troubled(collected, bounds)
-            self._mood_carry = trouble
+            self._mood_carry = self._mood_global(trouble)
             new = np.setdiff1d(trouble, marked)
             if comm.allreduce(int(len(new))) == 0 or npass == cfg.mood_passes:
                 break
-            marked = np.union1d(marked, new)
+            marked = np.union1d(marked, self._mood_global(new))
             self._restore_state(saved)
             self._mood_restart(marked, np.union1d(marked, self._mood_carry_f))
-        self._mood_carry_f = self._mood_apriori()
-        force = np.union1d(marked, force)
-        fl = self.ps.kind[: self.ps.n_owned] == FLUID
+        # halo copies of v and e as the corrector left their sources (the a priori marks
+        # read v, the next step's local bounds e; the evaluation copied the predicted ones)
+        self.domain.update_halos(self.ps, ("v", "e"))
+        self._mood_carry_f = self._mood_global(self._mood_apriori())
+        n = self.ps.n_owned
+        fl = self.ps.kind[:n] == FLUID
         self.mood_evals += int(fl.sum())
-        self.mood_count += int(len(force))
+        self.mood_count += int(np.isin(self.ps.id[:n], force).sum())  # (owned now)
         self.mood_marked_steps += int(comm.allreduce(int(len(force))) > 0)
         self.mood_redone += int(npass > 0)
         msgs = [m for m in comm.allgather(collected[0][1] if collected else None) if m]
@@ -637,22 +670,18 @@ class Simulation:
         shock, pair = cfg.get("mood_shock", 0), cfg.get("mood_pair", 0)
         if not (shock > 0 or pair > 0) or g is None or len(g.order) != ps.n:
             return np.zeros(0, np.int64)
-        from .robust import grow_marks, nearest_distance, shock_marks
+        from .robust import nearest_distance, shock_marks
         fl = ps.kind[:n] == FLUID
         ids = np.zeros(0, np.int64)
         if shock > 0:  # grown: the whole shock, which the AV spreads over a support or two
             s = fl & shock_marks(ps, g, shock)
-            if s.any():
-                self.mood_why["shock"] += 1
-                ids = ps.id[:n][s]
-                for _ in range(cfg.mood_grow):
-                    ids = np.union1d(ids, ps.id[:n][fl & grow_marks(ps, g, ids)])
+            self.mood_why["shock"] += self._mood_any(s.any())
+            ids = self._mood_grow(ps.id[:n][s], cfg.mood_grow)
         if pair > 0:  # both particles of a close pair, not grown
             spacing = (ps.m[:n] / ps.rho[:n]) ** (1.0 / ps.dim)
             s = fl & (nearest_distance(ps, g) < pair * spacing)
-            if s.any():
-                self.mood_why["pair"] += 1
-                ids = np.union1d(ids, ps.id[:n][s])
+            self.mood_why["pair"] += self._mood_any(s.any())
+            ids = np.union1d(ids, ps.id[:n][s])
         return ids
 
     def _mood_troubled(self, collected, bounds):
@@ -660,34 +689,60 @@ class Simulation:
         cfg, ps, n = self.cfg, self.ps, self.ps.n_owned
         fl = ps.kind[:n] == FLUID
         ids = [c[0] for c in collected]
-        if ids:
-            self.mood_why["invalid"] += 1
+        self.mood_why["invalid"] += self._mood_any(bool(ids))
         if bounds is not None:
             from .robust import outside_bounds
-            b_ids, vmin, vmax = bounds
+            b_ids, vmin, vmax = self._mood_bounds_here(bounds)
             srt = np.argsort(b_ids)
             rows = srt[np.searchsorted(b_ids[srt], ps.id[:n])]
             out = fl & outside_bounds(np.stack([ps.rho[:n], ps.e[:n]], axis=1),
                                       vmin[rows], vmax[rows], cfg.mood_tol)
-            if out.any():
-                self.mood_why["bounds"] += 1
-                ids.append(ps.id[:n][out])
+            self.mood_why["bounds"] += self._mood_any(out.any())
+            ids.append(ps.id[:n][out])
         if cfg.mood_s > 0:  # a deficient neighbourhood of the run's kernel (both schemes)
             # with the run's kernel's density also where the base pass replaced it
             rho = ps.rho[:n] if self._mood_rho_ho is None else self._mood_rho_ho
             S = rho - ps.m[:n] * self.kernel.w0(ps.H[:n])
             thin = fl & (S < cfg.mood_s * rho) & (S != 0)  # S_a = 0: no neighbours at all
-            if thin.any():
-                self.mood_why["S"] += 1
-                ids.append(ps.id[:n][thin])
-        if not ids:
-            return np.zeros(0, np.int64)
-        ids = np.unique(np.concatenate(ids))
+            self.mood_why["S"] += self._mood_any(thin.any())
+            ids.append(ps.id[:n][thin])
+        ids = np.unique(np.concatenate(ids)) if ids else np.zeros(0, np.int64)
+        return self._mood_grow(ids, cfg.mood_grow)  # the marked particles' neighbours too
+
+    def _mood_global(self, ids):
+        """Under MPI the union of every rank's ``ids`` (marks are kept by id on every
+        rank, so that a particle that migrates keeps its mark); serial: ``ids``."""
+        if not self._mood_mpi:
+            return ids
+        return np.unique(np.concatenate([np.asarray(a, np.int64) for a in self.comm.allgather(ids)]))
+
+    def _mood_any(self, flag) -> int:
+        """1 if ``flag`` holds on some rank (collective under MPI), else 0: the steps
+        per criterion in summary.json count a step once, whichever ranks marked."""
+        return int(self.comm.allreduce(int(bool(flag)), "max")) if self._mood_mpi else int(bool(flag))
+
+    def _mood_grow(self, ids, layers):
+        """``ids`` and the owned fluid particles within the support of one of them,
+        ``layers`` times, on the last evaluation's grid (unchanged where that grid is
+        gone). Collective under MPI: the marks of halo particles come from their owners
+        (a halo update), on every rank alike, also where a rank has none."""
+        ps, n = self.ps, self.ps.n_owned
         g = getattr(self.backend, "grid", None)
-        if cfg.mood_grow and g is not None and len(g.order) == ps.n:
-            from .robust import grow_marks
-            for _ in range(cfg.mood_grow):  # the marked particles' neighbours too
-                ids = np.union1d(ids, ps.id[:n][fl & grow_marks(ps, g, ids)])
+        if not layers or g is None or len(g.order) != ps.n:
+            return ids
+        if not self._mood_mpi and not len(ids):
+            return ids
+        from .robust import grow_marks
+        fl = ps.kind[:n] == FLUID
+        for _ in range(layers):
+            ps._mark = np.zeros(ps.n)
+            ps._mark[:n] = np.isin(ps.id[:n], ids)
+            try:
+                self.domain.update_halos(ps, ("_mark",))
+                marked = ps._mark > 0.5
+            finally:
+                del ps._mark
+            ids = np.union1d(ids, ps.id[:n][fl & grow_marks(ps, g, marked)])
         return ids
 
     def _mood_density(self) -> None:
@@ -721,12 +776,19 @@ class Simulation:
         """Called from _check_rhs: the base pass's right-hand side (KD, kernel CkO2, on
         each particle's density of this evaluation: the base pass's where _mood_density
         gave it, the run's elsewhere) for the recomputed particles."""
-        if self._mood_cur is None:
+        if self._mood_mpi:  # collective: the halo update where any rank has marks
+            if not self.comm.allreduce(int(self._mood_cur is not None)):
+                return diag
+            self.domain.update_halos(self.ps, self.base_halo_fields)
+            if self._mood_cur is None:
+                return diag
+        elif self._mood_cur is None:
             return diag
+        else:
+            self.domain.update_halos(self.ps, self.base_halo_fields)
         mask = self._mood_cur
         ps, n = self.ps, self.ps.n_owned
         dv, de = ps.dv[:n].copy(), ps.de[:n].copy()
-        self.domain.update_halos(ps, self.base_halo_fields)
         db = self.base_backend.rhs(ps)
         ps.dv[:n] = np.where(mask[:, None], ps.dv[:n], dv)
         ps.de[:n] = np.where(mask, ps.de[:n], de)

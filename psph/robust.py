@@ -71,11 +71,10 @@ def _grow(n_owned, x, xs, lo, hi, Ha, marked_s, out):
         out[i] = hit
 
 
-def grow_marks(ps, grid, marked_ids):
+def grow_marks(ps, grid, marked):
     """Boolean over the owned particles: the particle or one within its support radius
-    (owned or halo, on ``grid``) has an id in ``marked_ids``."""
+    (owned or halo, on ``grid``) is ``marked`` (boolean over all ps.n particles)."""
     n = ps.n_owned
-    marked = np.isin(ps.id, marked_ids)
     out = np.zeros(n, np.bool_)
     _grow(n, ps.x, grid.sorted(ps.x), grid.lo, grid.hi, np.ascontiguousarray(ps.H[:n]),
           np.ascontiguousarray(marked[grid.order]), out)

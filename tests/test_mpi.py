@@ -90,7 +90,7 @@ def run_scene(name, comm, sets):
     from psph.driver import Simulation
     from psph.scenes import get_scene
     cls = get_scene(name)
-    # mood (the a posteriori fallback) runs in one CPU process only: off on both sides
+    # mood off unless ``sets`` turns it on (test_ranks_equal_serial_with_mood)
     cfg = resolve(cls, {}, {"progress": "false", "mood": "false", **sets})
     sim = Simulation(cls(cfg), cfg, comm=comm)
     summary = sim.run()
@@ -133,6 +133,25 @@ def test_ranks_equal_serial_sod(comm, scheme, integrator, h_mode):
     assert any(b["rebalanced"] for b in summary["balance_log"])
 
 
+
+
+@pytest.mark.parametrize("scene,sets", [
+    ("sod", {"t_end": "0.05", "scheme": "DF", "h_mode": "adaptive"}),
+    ("strong_shock", {"t_end": "0.004", "scheme": "DF", "kernel": "C4O4"}),
+])
+def test_ranks_equal_serial_with_mood(comm, scene, sets):
+    """mood on (the fallback's redo decisions, the base pass's halo updates and the
+    marks of halo particles agreed between ranks): any rank count gives the particles
+    and the fallback counts of one rank, with cuts forced to move. The strong shock's
+    jump (and its a priori shock marks, grown by a support) lies at the 2-rank cut."""
+    from psph.parallel.comm import SerialComm
+    sets = {**sets, "mood": "true", "rebalance_every": "7", "rebalance_threshold": "1.0"}
+    _, summary, par = run_scene(scene, comm, sets)
+    _, ser_summary, ser = run_scene(scene, SerialComm(), sets)
+    assert_same_particles(comm, par, ser)
+    assert summary["mood_fraction"] == ser_summary["mood_fraction"] > 0
+    assert summary["mood_marks"] == ser_summary["mood_marks"]
+    assert summary["mood_steps_redone"] == ser_summary["mood_steps_redone"]
 
 
 @pytest.mark.parametrize("h_mode", ["fixed", "adaptive"])
