@@ -151,10 +151,10 @@ RUN_PARAMS = (
            "neighbour within its support approaching faster than mood_shock times the smaller "
            "sound speed of the two (-v_ab . r_ab / r > mood_shock min(c_a, c_b): a strong "
            "shock; grown by mood_grow) takes the base pass's force, without a redo (0: off)"),
-    nonneg("mood_pair", 0.5, "mood: a priori marks for the next step: a particle whose nearest "
-           "neighbour is closer than this fraction of its spacing (m_a / rho_a)^(1/d) "
-           "(pairing or crossing particles; grown by mood_grow) takes the base pass, whose KD "
-           "pressure force pushes them apart (0: off)"),
+    nonneg("mood_pair", 0.5, "mood, scheme DF: a priori marks for the next step: a particle "
+           "whose nearest neighbour is closer than this fraction of its spacing (m_a / "
+           "rho_a)^(1/d) (pairing or crossing particles, which DF's pressure force, a "
+           "difference of p, does not push apart) takes the base pass's KD force (0: off)"),
     Param("mood_passes", 2, "mood: at most this many recomputations of a step (marks "
           "accumulate)", int, minimum=1),
     nonneg("s_floor", 0.0, "DF regularisation: S_a floored at s_floor * rho_a (0: off)"),

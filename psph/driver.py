@@ -523,8 +523,7 @@ class Simulation:
         self.mood_marked_steps = 0  # steps with at least one particle marked
         self.mood_why = {"invalid": 0, "bounds": 0, "S": 0, "shock": 0, "pair": 0}
         want = bool(cfg.get("mood", False))
-        # one process, CPU backend only: under MPI its redo decisions are not yet
-        # collective (a run on 2 ranks hung), so it is off there, said in the log
+        # CPU backend only (the local bounds and marks use its grid)
         self.mood_on = want and getattr(self.backend, "name", "") == "cpu"
         # under MPI every decision of a mood step is collective (marks of halo particles
         # come from their owners; a redo, a failure and the base pass's halo updates
@@ -661,13 +660,16 @@ class Simulation:
         evaluation's grid (its evaluations take the base pass's force there from its
         start, no redo): a shock within the support (mood_shock: a neighbour approaching
         faster than mood_shock min(c_a, c_b); grown by mood_grow supports), or a
-        neighbour nearer than mood_pair (m_a / rho_a)^(1/d) (particles pairing or
-        crossing: DF's pressure force, a difference of p, does not push apart two
-        particles of equal pressure, the base KD pass does; not grown). Empty where
+        neighbour nearer than mood_pair (m_a / rho_a)^(1/d) (scheme DF: particles
+        pairing or crossing; DF's pressure force, a difference of p, does not push apart
+        two particles of equal pressure, the base KD pass does; not grown). Empty where
         both are off or the grid is gone."""
         cfg, ps, n = self.cfg, self.ps, self.ps.n_owned
         g = getattr(self.backend, "grid", None)
-        shock, pair = cfg.get("mood_shock", 0), cfg.get("mood_pair", 0)
+        shock = cfg.get("mood_shock", 0)
+        # close pairs: DF only (KD's p_a/rho_a^2 + p_b/rho_b^2 pushes them apart itself;
+        # marked in KD they only perturb it: Sod KD C4O4 L1(rho) 2.23e-3 -> 6.1e-3)
+        pair = cfg.get("mood_pair", 0) if cfg.scheme == "DF" else 0
         if not (shock > 0 or pair > 0) or g is None or len(g.order) != ps.n:
             return np.zeros(0, np.int64)
         from .robust import nearest_distance, shock_marks
