@@ -147,7 +147,7 @@ RUN_PARAMS = (
            "(the run's kernel, both schemes) is below mood_s rho_a (0: off)"),
     nonneg("mood_grow", 1, "mood: also recompute the particles within the support of a marked "
            "one, this many layers (0: the marked ones only)", int),
-    nonneg("mood_shock", 1.0, "mood: a priori marks for the next step: a particle with a "
+    nonneg("mood_shock", 1.0, "mood, scheme DF: a priori marks for the next step: a particle with a "
            "neighbour within its support approaching faster than mood_shock times the smaller "
            "sound speed of the two (-v_ab . r_ab / r > mood_shock min(c_a, c_b): a strong "
            "shock; grown by mood_grow) takes the base pass's force, without a redo (0: off)"),

@@ -658,18 +658,22 @@ class Simulation:
     def _mood_apriori(self):
         """Ids of the owned fluid particles marked a priori for the next step, on the last
         evaluation's grid (its evaluations take the base pass's force there from its
-        start, no redo): a shock within the support (mood_shock: a neighbour approaching
+        start, no redo), scheme DF: a shock within the support (mood_shock: a neighbour approaching
         faster than mood_shock min(c_a, c_b); grown by mood_grow supports), or a
-        neighbour nearer than mood_pair (m_a / rho_a)^(1/d) (scheme DF: particles
-        pairing or crossing; DF's pressure force, a difference of p, does not push apart
+        neighbour nearer than mood_pair (m_a / rho_a)^(1/d) (particles pairing or
+        crossing; DF's pressure force, a difference of p, does not push apart
         two particles of equal pressure, the base KD pass does; not grown). Empty where
         both are off or the grid is gone."""
         cfg, ps, n = self.cfg, self.ps, self.ps.n_owned
         g = getattr(self.backend, "grid", None)
-        shock = cfg.get("mood_shock", 0)
-        # close pairs: DF only (KD's p_a/rho_a^2 + p_b/rho_b^2 pushes them apart itself;
-        # marked in KD they only perturb it: Sod KD C4O4 L1(rho) 2.23e-3 -> 6.1e-3)
-        pair = cfg.get("mood_pair", 0) if cfg.scheme == "DF" else 0
+        # scheme DF only: both guard against DF's own failures (its volume-weighted
+        # pressure differences push a hot particle at a strong shock into the light gas;
+        # it does not push apart a close pair of equal pressure). Marked in KD they only
+        # perturb it: Sod KD C4O4 L1(rho) 2.23e-3 -> 6.1e-3 with the pair marks,
+        # strong_shock KD C4O6 0.098 -> 0.258 with the shock marks (tools/NOTES.md)
+        df = cfg.scheme == "DF"
+        shock = cfg.get("mood_shock", 0) if df else 0
+        pair = cfg.get("mood_pair", 0) if df else 0
         if not (shock > 0 or pair > 0) or g is None or len(g.order) != ps.n:
             return np.zeros(0, np.int64)
         from .robust import nearest_distance, shock_marks

@@ -102,11 +102,12 @@ def test_mood_rescues_the_strong_shock_c4o6():
     sets = dict(kernel="C4O6", scheme="KD", t_end=0.006)
     with pytest.raises(SimulationFailure, match="time step fell"):
         make("strong_shock", mood="false", **sets).run()
-    # the a posteriori criteria alone (the a priori shock marks take 15 % of the
-    # particle-steps here: the whole shocked shell)
-    s = make("strong_shock", mood="true", mood_shock=0, mood_pair=0, **sets).run()
+    s = make("strong_shock", mood="true", **sets).run()
     assert s["failed"] is None and s["t"] == pytest.approx(0.006)
     assert 0 < s["mood_fraction"] < 0.05 and s["mood_steps_redone"] > 0
+    # the a priori marks are DF's (with KD they took 15 % of the particle-steps here,
+    # the whole shocked shell, and made L1(rho) 2.6x worse)
+    assert s["mood_marks"]["shock"] == 0 and s["mood_marks"]["pair"] == 0
 
 
 def test_shock_marks_and_nearest_distance_match_brute_force():
