@@ -137,8 +137,10 @@ RUN_PARAMS = (
           "pairing mode needs the AV where the flow is uniform: Sod fails below 0.2)",
           float, check=lambda v: None if v == -1.0 or v >= 0.0
           else "allowed: -1 (the scheme's floor) or alpha_min >= 0"),
-    positive("av_switch_eps", 1e-4, "av_switch = balsara: eps of the noise term eps c_a / "
-             "H_a in the Balsara factor's denominator (H_a: the support radius)"),
+    positive("av_switch_eps", 1e-2, "av_switch = balsara: eps of the noise term eps c_a / "
+             "H_a in the Balsara factor's denominator (H_a: the support radius; 1e-2: the "
+             "smallest measured value that keeps the sound wave's order-4 errors, "
+             "tools/NOTES.md session 4; Balsara's own 1e-4 leaves order 2)"),
     Param("ac", True, "artificial conductivity on/off", bool),
     nonneg("alpha_tc", 0.01, "artificial conductivity coefficient"),
     nonneg("eps_df", 0.0, "DF regularisation: r^2 + eps_df H^2 in the DF denominators (0: off)"),
