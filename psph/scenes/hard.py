@@ -259,10 +259,11 @@ class Noh(Scene):
     dim = 1
     summary = "planar Noh problem (wall heating), 1D, exact solution"
     # df_kd_jump = 2, as strong_shock (a shock into cold gas: the KD form across it).
-    # Measured with the mood fallback on (tools/NOTES.md, "Robustness layer, session 3"):
-    # with 10, DF stops on a collapsing time step with 5 of the 9 kernels (the post-shock
-    # gas heats without bound near the wall, over many steps: not a one-step local
-    # violation the fallback sees); with 2, 7 of 9 reach t_end within 40 s.
+    # Measured with the mood fallback on (tools/NOTES.md, "Robustness layer, session 3"
+    # and "Robustness, session 4"): with 10, DF stops on a collapsing time step with 5 of
+    # the 9 kernels; with 2 and mood's a priori marks (the particles that pile up at the
+    # wall are close pairs) all 9 reach t_end, 7 within the suite's bound (with 20: all
+    # reach it, L1(rho) 0.53-0.96).
     defaults = {"H": 0.02, "t_end": 0.6, "dt": 1e-2, "dt_mode": "courant", "cfl": 0.3,
                 "df_kd_jump": 2.0}
     params = (

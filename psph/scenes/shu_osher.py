@@ -3,9 +3,13 @@
 Shu & Osher (1989), J. Comput. Phys. 83, 32. x in [-5, 5], gamma = 1.4, t = 1.8;
 x < -4: rho = 27/7, u = 4 sqrt(35)/9, p = 31/3; else rho = 1 + 0.2 sin 5x, u = 0, p = 1.
 Equal-mass particles placed by inverting the cumulative mass. The jump at x = -4 is a
-tanh ramp of half-width ``jump_width`` H (default H/2): DF with C4O4 fails at the sharp
-jump within t = 0.02 (negative e behind the interface, whatever dt or AV), and survives
-the ramp; KD runs either way (``--set jump_width=0`` for the sharp jump). The left state streams in
+tanh ramp of half-width ``jump_width`` H (default H/2; ``--set jump_width=0`` for the
+sharp jump). KD runs either way. DF with C4O4 at the sharp jump: without the ``mood``
+fallback it stops by t = 0.02 (the particle at the jump heats, is pushed into the light
+gas and crosses its neighbours); with psph's defaults (mood's a priori marks at the
+shock and at close pairs) it reaches t = 1.8 with 1 % of the particle-steps marked, but
+with L1(rho) 0.99 against 0.15 for the ramp (shock 4 H ahead; tools/NOTES.md,
+"Robustness, session 4"). The left state streams in
 at u = 2.63, so it extends to x = -10.2 (its left end, ``buffer`` H wide, is a frozen
 piston moving with the inflow); the right end beyond x = 5 is a frozen buffer at rest.
 
