@@ -60,3 +60,13 @@ def crash_on_rename(monkeypatch, final_name):
         real(src, dst)
 
     monkeypatch.setattr(os, "replace", replace)
+
+
+def assert_conserves(ps, n):
+    """The evaluated dv, de of the first n particles (all of them owned, no walls) conserve
+    momentum and total energy to rounding: sum m dv = 0, sum m (v . dv + de) = 0."""
+    m, v = ps.m[:n], ps.v[:n]
+    scale = np.abs(m[:, None] * ps.dv).sum()
+    assert np.abs((m[:, None] * ps.dv).sum(axis=0)).max() < 1e-12 * scale
+    dE = (m * ((v * ps.dv).sum(axis=1) + ps.de)).sum()
+    assert abs(dE) < 1e-12 * (np.abs(m * (v * ps.dv).sum(axis=1)).sum() + np.abs(m * ps.de).sum())

@@ -31,7 +31,7 @@ from psph.parallel.domain import Domain
 from psph.particles import FROZEN, ParticleSet
 from psph.scenes import get_scene
 
-from helpers import evaluate, lattice, make_cfg
+from helpers import assert_conserves, evaluate, lattice, make_cfg
 
 
 def switch_cfg(**over):
@@ -251,11 +251,7 @@ def test_kd_with_switch_conserves_momentum_and_energy(dim):
     n = ps.n_owned
     s = ps.av_s[:n]
     assert s.min() >= 0.1 and s.max() <= 1.0 and np.ptp(s) > 0.3  # really switched
-    m, v = ps.m[:n], ps.v[:n]
-    scale = np.abs(m[:, None] * ps.dv).sum()
-    assert np.abs((m[:, None] * ps.dv).sum(axis=0)).max() < 1e-12 * scale
-    dE = (m * ((v * ps.dv).sum(axis=1) + ps.de)).sum()
-    assert abs(dE) < 1e-12 * (np.abs(m * (v * ps.dv).sum(axis=1)).sum() + np.abs(m * ps.de).sum())
+    assert_conserves(ps, n)
 
 
 @pytest.mark.parametrize("scheme", ["KD", "DF"])

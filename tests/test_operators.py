@@ -6,7 +6,7 @@ import pytest
 
 from psph.particles import ParticleSet
 
-from helpers import evaluate, lattice, make_cfg
+from helpers import assert_conserves, evaluate, lattice, make_cfg
 
 # lattice size per dimension: support H = 4 dx (1D: 6 dx), and enough cells that the
 # tested centre particle is 2 H from every edge
@@ -121,11 +121,7 @@ def test_kd_conserves_momentum_and_energy(dim, kernel, av_kernel):
                    av_kernel=av_kernel)
     evaluate(ps, cfg)
     n = ps.n_owned
-    m, v = ps.m[:n], ps.v[:n]
-    scale = np.abs(m[:, None] * ps.dv).sum()
-    assert np.abs((m[:, None] * ps.dv).sum(axis=0)).max() < 1e-12 * scale
-    dE = (m * ((v * ps.dv).sum(axis=1) + ps.de)).sum()
-    assert abs(dE) < 1e-12 * (np.abs(m * (v * ps.dv).sum(axis=1)).sum() + np.abs(m * ps.de).sum())
+    assert_conserves(ps, n)
 
 
 @pytest.mark.parametrize("scheme", ["KD", "DF"])
