@@ -527,6 +527,7 @@ class Simulation:
         self.mood_redone = 0        # steps redone (a check marked new particles)
         self.mood_marked_steps = 0  # steps with at least one particle marked
         self.mood_why = {"invalid": 0, "bounds": 0, "S": 0, "shock": 0, "pair": 0}
+        self._mood_thin_said = False  # the "most particles thin" line logged
         want = bool(cfg.get("mood", False))
         # CPU backend only (the local bounds and marks use its grid)
         self.mood_on = want and getattr(self.backend, "name", "") == "cpu"
@@ -715,10 +716,39 @@ class Simulation:
             rho = ps.rho[:n] if self._mood_rho_ho is None else self._mood_rho_ho
             S = rho - ps.m[:n] * self.kernel.w0(ps.H[:n])
             thin = fl & (S < cfg.mood_s * rho) & (S != 0)  # S_a = 0: no neighbours at all
-            self.mood_why["S"] += self._mood_any(thin.any())
+            hit = self._mood_any(thin.any())
+            self.mood_why["S"] += hit
+            if hit and not self._mood_thin_said:
+                self._mood_thin_warning(thin, fl, S, rho)
             ids.append(ps.id[:n][thin])
         ids = np.unique(np.concatenate(ids)) if ids else np.zeros(0, np.int64)
         return self._mood_grow(ids, cfg.mood_grow)  # the marked particles' neighbours too
+
+    def _mood_thin_warning(self, thin, fl, S, rho) -> None:
+        """Once a run: where the S_a test marks most fluid particles (collective), say
+        that the run is in effect its base kernel's KD run and what would help."""
+        c = self.comm
+        n_thin, n_fl = c.allreduce(int(thin.sum())), c.allreduce(int(fl.sum()))
+        if n_thin <= 0.5 * max(n_fl, 1):
+            return
+        self._mood_thin_said = True
+        cfg = self.cfg
+        q = 1.0 - S[fl] / rho[fl]  # m_a W_aa / rho_a
+        q_med = float(np.median(q)) if len(q) else 0.0
+        q_med = c.allreduce(q_med) / c.size
+        base = cfg.kernel[:3] + "2"
+        if self.adaptive:
+            # m W_aa / rho_a falls about as 1 / n_ngb
+            from .config import DEFAULT_NGB
+            ngb = cfg.n_ngb or DEFAULT_NGB[self.ps.dim]
+            hint = f"raise n_ngb (from {ngb:g} to about {ngb * q_med / (1.0 - cfg.mood_s) * 1.2:.0f})"
+        else:
+            hint = "raise H"
+        self.log(f"mood: {100.0 * n_thin / max(n_fl, 1):.0f} % of the fluid particles have "
+                 f"S_a < mood_s rho_a = {cfg.mood_s:g} rho_a with kernel {cfg.kernel} "
+                 f"(median m_a W_aa / rho_a = {q_med:.2f}: too few neighbours for it); they "
+                 f"take the base kernel {base} and the KD form, so this run is mostly a "
+                 f"{base} KD run: {hint}, or lower mood_s")
 
     def _mood_global(self, ids):
         """Under MPI the union of every rank's ``ids`` (marks are kept by id on every

@@ -190,3 +190,23 @@ def test_double_rarefaction_df_keeps_the_near_vacuum():
     assert s["metrics"]["gap_rel"] > 4
     s = make("double_rarefaction", scheme="DF", kernel="C4O4").run()
     assert s["failed"] is None and s["metrics"]["gap_rel"] < 2
+
+
+def test_most_particles_thin_is_said_once():
+    """3D C4O4 with 80 neighbours: m_a W_aa is ~0.7 rho_a, so the S_a test marks most
+    particles and the run is in effect a C4O2 KD run: one log line says so and names
+    n_ngb; with enough neighbours (120) nothing is marked and nothing is said."""
+    for ngb, expect in ((80, True), (120, False)):
+        cls = get_scene("sphere")
+        cfg = resolve(cls, {}, {"progress": "false", "n_particles": "3000", "n_ngb": str(ngb),
+                                "scheme": "KD", "kernel": "C4O4", "t_end": "0.006"})
+        lines = []
+        sim = Simulation(cls(cfg), cfg, log=lines.append)
+        sim.run()
+        said = [m for m in lines if "mostly a C4O2 KD run" in m]
+        assert len(said) == (1 if expect else 0), lines
+        if expect:
+            assert "raise n_ngb (from 80 to about" in said[0]
+            assert sim.mood_count > 0.5 * sim.mood_evals
+        else:
+            assert sim.mood_count == 0
