@@ -734,8 +734,8 @@ class Simulation:
         self._mood_thin_said = True
         cfg = self.cfg
         q = 1.0 - S[fl] / rho[fl]  # m_a W_aa / rho_a
-        q_med = float(np.median(q)) if len(q) else 0.0
-        q_med = c.allreduce(q_med) / c.size
+        # the ranks' medians weighted by their fluid particles (a rank with none adds 0)
+        q_med = c.allreduce(float(np.median(q)) * len(q) if len(q) else 0.0) / max(n_fl, 1)
         base = cfg.kernel[:3] + "2"
         if self.adaptive:
             # m W_aa / rho_a falls about as 1 / n_ngb

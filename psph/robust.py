@@ -15,6 +15,14 @@ from numba import njit, prange
 from .schemes.common import pair_r2
 
 
+def _support_rows(ps, grid):
+    """(H_a, lo, hi) of the owned particles: their support radii and their candidate
+    rows on ``grid`` cut to them (Grid.reach), for the loops over r < H_a below."""
+    Ha = np.ascontiguousarray(ps.H[:ps.n_owned])
+    lo, hi = grid.reach(ps.x, Ha)
+    return Ha, lo, hi
+
+
 @njit(parallel=True, cache=True)
 def _local_minmax(n_owned, x, xs, lo, hi, Ha, vals_s, vmin, vmax):
     """Min and max of each column of ``vals_s`` (sorted like xs) over the particles
@@ -45,8 +53,7 @@ def local_minmax(ps, grid, fields=("rho", "e")):
     vals = np.ascontiguousarray(np.stack([getattr(ps, f) for f in fields], axis=1)[grid.order])
     vmin = np.empty((n, len(fields)))
     vmax = np.empty((n, len(fields)))
-    Ha = np.ascontiguousarray(ps.H[:n])
-    lo, hi = grid.reach(ps.x, Ha)
+    Ha, lo, hi = _support_rows(ps, grid)
     _local_minmax(n, ps.x, grid.sorted(ps.x), lo, hi, Ha, vals, vmin, vmax)
     return vmin, vmax
 
@@ -77,8 +84,7 @@ def grow_marks(ps, grid, marked):
     (owned or halo, on ``grid``) is ``marked`` (boolean over all ps.n particles)."""
     n = ps.n_owned
     out = np.zeros(n, np.bool_)
-    Ha = np.ascontiguousarray(ps.H[:n])
-    lo, hi = grid.reach(ps.x, Ha)
+    Ha, lo, hi = _support_rows(ps, grid)
     _grow(n, ps.x, grid.sorted(ps.x), lo, hi, Ha, np.ascontiguousarray(marked[grid.order]), out)
     return out
 
@@ -117,8 +123,7 @@ def shock_marks(ps, grid, mach):
     whole jump lies within the support; not a contact or a rarefaction)."""
     n = ps.n_owned
     out = np.zeros(n, np.bool_)
-    Ha = np.ascontiguousarray(ps.H[:n])
-    lo, hi = grid.reach(ps.x, Ha)
+    Ha, lo, hi = _support_rows(ps, grid)
     _shock(n, ps.x, ps.v, ps.c, grid.sorted(ps.x), grid.sorted(ps.v), grid.sorted(ps.c),
            lo, hi, Ha, float(mach), out)
     return out
@@ -143,7 +148,6 @@ def nearest_distance(ps, grid):
     on ``grid``), at most its support radius H_a (none nearer)."""
     n = ps.n_owned
     out = np.empty(n)
-    Ha = np.ascontiguousarray(ps.H[:n])
-    lo, hi = grid.reach(ps.x, Ha)
+    Ha, lo, hi = _support_rows(ps, grid)
     _nearest(n, ps.x, grid.sorted(ps.x), grid.me, lo, hi, Ha, out)
     return out
