@@ -489,14 +489,14 @@ class Simulation:
         before it is restored and the step retried with dt / 4, at most
         cfg.max_retries times (each logged in ``self.retries``); then the failure
         propagates. Collective: a failure is raised on every rank alike."""
-        one = self._mood_step if self.mood_on else self.step
         if self.cfg.max_retries == 0:
-            one(dt)
+            self._mood_step(dt) if self.mood_on else self.step(dt)
             return
         saved = self._save_state()
         for attempt in range(self.cfg.max_retries + 1):
             try:
-                one(dt)
+                # (each attempt starts from ``saved``: the mood step redoes from it too)
+                self._mood_step(dt, saved) if self.mood_on else self.step(dt)
                 return
             except SimulationFailure as exc:
                 if attempt == self.cfg.max_retries or isinstance(exc, TimeStepCollapse):
@@ -518,6 +518,9 @@ class Simulation:
         self._mood_collect = None   # a mood step: failed checks are collected here
         self._mood_cur = None
         self._mood_bounds_at = (None, None)
+        # the next step's bounds, from the walk of the a priori marks at the end of this
+        # one (the same state and grid); kept apart, so that a retried step keeps its own
+        self._mood_bounds_next = (None, None)
         self._mood_carry = np.zeros(0, np.int64)  # ids marked by the last step's check
         self._mood_carry_f = np.zeros(0, np.int64)  # ids marked a priori for the next step
         self._mood_dens = None      # ids whose density comes from the base pass too
@@ -555,14 +558,15 @@ class Simulation:
         start of the step (the last evaluation's grid), or None where that grid is gone
         (after a restore or a restart) or mood_tol = 0. Kept per step number, so that a
         retried step uses the bounds of its start."""
-        at, bounds = self._mood_bounds_at
-        if at == self.step_no and bounds is not None:
-            return bounds
+        for at, bounds in (self._mood_bounds_at, self._mood_bounds_next):
+            if at == self.step_no and bounds is not None:
+                self._mood_bounds_at = (at, bounds)
+                return bounds
         bounds = None
         ps, g = self.ps, getattr(self.backend, "grid", None)
         if self.cfg.mood_tol > 0 and g is not None and len(g.order) == ps.n:
-            from .robust import local_minmax
-            vmin, vmax = local_minmax(ps, g, ("rho", "e"))
+            from .robust import neighbourhood_scan
+            vmin, vmax = neighbourhood_scan(ps, g)[:2]
             bounds = (ps.id[: ps.n_owned].copy(), vmin, vmax)
         self._mood_bounds_at = (self.step_no, bounds)
         return bounds
@@ -583,7 +587,7 @@ class Simulation:
                 np.concatenate([vmin] + [p[1] for p in parts]),
                 np.concatenate([vmax] + [p[2] for p in parts]))
 
-    def _mood_step(self, dt) -> None:
+    def _mood_step(self, dt, saved=None) -> None:
         """One step with the a posteriori fallback: take it with the run's kernel and
         scheme; mark the fluid particles whose new state is invalid (a failed state, S_a
         or rhs check), whose neighbourhood is deficient for the run's kernel (S_a = rho_a -
@@ -596,7 +600,8 @@ class Simulation:
         the step (SimulationFailure: retried with dt / 4 where max_retries allows)."""
         cfg, comm = self.cfg, self.comm
         bounds = self._mood_bounds()
-        saved = self._save_state()
+        if saved is None:  # (else the caller's copy of this same state)
+            saved = self._save_state()
         # the particles the last step kept marked start marked (no redo where the same
         # particles stay troubled, as at a thin neighbourhood); each step's final check
         # decides anew which stay
@@ -654,6 +659,7 @@ class Simulation:
         too, so that the redone step's first kick and drift use them (the step keeps
         its dt)."""
         dt_next = self.dt_next
+        self._mood_bounds_next = (None, None)  # the state changes: no longer its bounds
         self._mood_mask, self._mood_dens, self._mood_collect = force, marked, []
         try:
             self.evaluate(migrate=True)
@@ -669,7 +675,8 @@ class Simulation:
         neighbour nearer than mood_pair (m_a / rho_a)^(1/d) (particles pairing or
         crossing; DF's pressure force, a difference of p, does not push apart
         two particles of equal pressure, the base KD pass does; not grown). Empty where
-        both are off or the grid is gone."""
+        both are off or the grid is gone. The same walk gives the next step's local
+        bounds (``_mood_bounds_next``: the state the next step starts from)."""
         cfg, ps, n = self.cfg, self.ps, self.ps.n_owned
         g = getattr(self.backend, "grid", None)
         # scheme DF only: both guard against DF's own failures (its volume-weighted
@@ -680,18 +687,25 @@ class Simulation:
         df = cfg.scheme == "DF"
         shock = cfg.get("mood_shock", 0) if df else 0
         pair = cfg.get("mood_pair", 0) if df else 0
-        if not (shock > 0 or pair > 0) or g is None or len(g.order) != ps.n:
+        if g is None or len(g.order) != ps.n:
             return np.zeros(0, np.int64)
-        from .robust import nearest_distance, shock_marks
+        bounds = cfg.mood_tol > 0
+        if not (shock > 0 or pair > 0 or bounds):
+            return np.zeros(0, np.int64)
+        from .robust import neighbourhood_scan
+        vmin, vmax, near_shock, dmin = neighbourhood_scan(ps, g, bounds, max(shock, 0.0),
+                                                          pair > 0)
+        if bounds:
+            self._mood_bounds_next = (self.step_no, (ps.id[:n].copy(), vmin, vmax))
         fl = ps.kind[:n] == FLUID
         ids = np.zeros(0, np.int64)
         if shock > 0:  # grown: the whole shock, which the AV spreads over a support or two
-            s = fl & shock_marks(ps, g, shock)
+            s = fl & near_shock
             self.mood_why["shock"] += self._mood_any(s.any())
             ids = self._mood_grow(ps.id[:n][s], cfg.mood_grow)
         if pair > 0:  # both particles of a close pair, not grown
             spacing = (ps.m[:n] / ps.rho[:n]) ** (1.0 / ps.dim)
-            s = fl & (nearest_distance(ps, g) < pair * spacing)
+            s = fl & (dmin < pair * spacing)
             self.mood_why["pair"] += self._mood_any(s.any())
             ids = np.union1d(ids, ps.id[:n][s])
         return ids
@@ -705,10 +719,12 @@ class Simulation:
         if bounds is not None:
             from .robust import outside_bounds
             b_ids, vmin, vmax = self._mood_bounds_here(bounds)
-            srt = np.argsort(b_ids)
-            rows = srt[np.searchsorted(b_ids[srt], ps.id[:n])]
+            if len(b_ids) != n or not np.array_equal(b_ids, ps.id[:n]):  # particles moved
+                srt = np.argsort(b_ids)
+                rows = srt[np.searchsorted(b_ids[srt], ps.id[:n])]
+                vmin, vmax = vmin[rows], vmax[rows]
             out = fl & outside_bounds(np.stack([ps.rho[:n], ps.e[:n]], axis=1),
-                                      vmin[rows], vmax[rows], cfg.mood_tol)
+                                      vmin, vmax, cfg.mood_tol)
             self.mood_why["bounds"] += self._mood_any(out.any())
             ids.append(ps.id[:n][out])
         if cfg.mood_s > 0:  # a deficient neighbourhood of the run's kernel (both schemes)

@@ -3,9 +3,10 @@
 The driver (psph/driver.py, ``Simulation._mood_step``) takes a step with the run's
 kernel and scheme, marks the particles whose new state is invalid or leaves a relaxed
 local maximum principle, and redoes the step with those particles evaluated by a second
-backend (the base kernel CkO2, scheme KD). This module holds the one neighbourhood loop
-that needs: the min / max of a field over each owned particle's neighbourhood, on the
-CPU backend's grid of the last evaluation (read only; no pair loop of a scheme changes).
+backend (the base kernel CkO2, scheme KD). This module holds the neighbourhood loops
+that needs, on the CPU backend's grid of the last evaluation (read only; no pair loop
+of a scheme changes): one walk for the local bounds of rho and e and DF's a priori
+marks (neighbourhood_scan, once a step), and the growth of a set of marks (grow_marks).
 """
 from __future__ import annotations
 
@@ -24,38 +25,83 @@ def _support_rows(ps, grid):
 
 
 @njit(parallel=True, cache=True)
-def _local_minmax(n_owned, x, xs, lo, hi, Ha, vals_s, vmin, vmax):
-    """Min and max of each column of ``vals_s`` (sorted like xs) over the particles
-    within Ha[i] of owned particle i (i itself included: r = 0)."""
-    nf = vals_s.shape[1]
+def _scan(n_owned, x, xs, v, vs, c, cs, me, lo, hi, Ha, rho_s, e_s, bounds, mach, near,
+          vmin, vmax, shock, dmin):
+    """One walk over the particles within Ha[i] of each owned particle i (i itself
+    included: r = 0): where ``bounds``, min and max of rho and e (sorted like xs:
+    columns 0, 1 of vmin, vmax); where mach > 0, shock[i]: some neighbour b (r > 0)
+    approaches faster than mach min(c_i, c_b); where ``near``, dmin[i]: the distance to
+    the nearest other particle (capped at Ha[i])."""
+    dim = x.shape[1]
     for i in prange(n_owned):
         H2 = Ha[i] * Ha[i]
-        for f in range(nf):
-            vmin[i, f] = np.inf
-            vmax[i, f] = -np.inf
+        rmin = np.inf
+        rmax = -np.inf
+        emin = np.inf
+        emax = -np.inf
+        hit = False
+        best = H2
         for k in range(lo.shape[1]):
             for j in range(lo[i, k], hi[i, k]):
-                if pair_r2(x, i, xs, j) < H2:
-                    for f in range(nf):
-                        v = vals_s[j, f]
-                        if v < vmin[i, f]:
-                            vmin[i, f] = v
-                        if v > vmax[i, f]:
-                            vmax[i, f] = v
+                r2 = pair_r2(x, i, xs, j)
+                if r2 >= H2:
+                    continue
+                if bounds:
+                    rmin = min(rmin, rho_s[j])
+                    rmax = max(rmax, rho_s[j])
+                    emin = min(emin, e_s[j])
+                    emax = max(emax, e_s[j])
+                if mach > 0.0 and not hit and r2 > 0.0:
+                    vr = 0.0
+                    for a in range(dim):
+                        vr += (v[i, a] - vs[j, a]) * (x[i, a] - xs[j, a])
+                    # approaching faster than mach x the smaller sound speed:
+                    # -v_ab . r_ab / r > mach min(c_a, c_b), squared (vr < 0)
+                    cm = mach * min(c[i], cs[j])
+                    if vr < 0.0 and vr * vr > cm * cm * r2:
+                        hit = True
+                if near and r2 < best and j != me[i]:
+                    best = r2
+        if bounds:
+            vmin[i, 0] = rmin
+            vmax[i, 0] = rmax
+            vmin[i, 1] = emin
+            vmax[i, 1] = emax
+        if mach > 0.0:
+            shock[i] = hit
+        if near:
+            dmin[i] = np.sqrt(best)
 
 
-def local_minmax(ps, grid, fields=("rho", "e")):
-    """(vmin, vmax), arrays (n_owned, len(fields)): min / max of each field over the
-    neighbours of every owned particle within its support radius ps.H (self included),
-    on ``grid`` (a psph.backends.cpu.Grid of the current particle set, halos included).
-    """
+def neighbourhood_scan(ps, grid, bounds=True, mach=0.0, nearest=False):
+    """One loop over the neighbours (r < H_a, on ``grid``: a psph.backends.cpu.Grid of
+    the current particle set, halos included) of every owned particle, for what the
+    fallback reads of a neighbourhood. Returns (vmin, vmax, shock, dmin):
+    - vmin, vmax (n_owned, 2; where ``bounds``, else None): min / max of rho (column 0)
+      and e (column 1) over the neighbours, self included (the local bounds);
+    - shock (bool, n_owned; where mach > 0, else None): a shock within the support, i.e.
+      some neighbour b approaches faster than ``mach`` times the smaller of the two
+      sound speeds, -v_ab . r_ab / r_ab > mach min(c_a, c_b) (supersonic convergence
+      across one support: a shock whose velocity jump exceeds the pre-shock sound speed
+      there, Mach > 1.77 for gamma = 1.4 if the whole jump lies within the support; not
+      a contact or a rarefaction);
+    - dmin (n_owned; where ``nearest``, else None): the distance to the nearest other
+      particle, at most H_a (none nearer)."""
     n = ps.n_owned
-    vals = np.ascontiguousarray(np.stack([getattr(ps, f) for f in fields], axis=1)[grid.order])
-    vmin = np.empty((n, len(fields)))
-    vmax = np.empty((n, len(fields)))
+    srt = grid.sorted
+    vmin = np.empty((n, 2))
+    vmax = np.empty((n, 2))
+    shock = np.zeros(n, np.bool_)
+    dmin = np.empty(n)
+    mach = float(mach)
     Ha, lo, hi = _support_rows(ps, grid)
-    _local_minmax(n, ps.x, grid.sorted(ps.x), lo, hi, Ha, vals, vmin, vmax)
-    return vmin, vmax
+    none1, none2 = ps.m[:0], ps.x[:0]
+    rho_s, e_s = (srt(ps.rho), srt(ps.e)) if bounds else (none1, none1)
+    v, vs, c, cs = (ps.v, srt(ps.v), ps.c, srt(ps.c)) if mach > 0 else (none2, none2, none1, none1)
+    _scan(n, ps.x, srt(ps.x), v, vs, c, cs, grid.me, lo, hi, Ha, rho_s, e_s, bool(bounds),
+          mach, bool(nearest), vmin, vmax, shock, dmin)
+    return ((vmin, vmax) if bounds else (None, None)) + (shock if mach > 0 else None,
+                                                           dmin if nearest else None)
 
 
 def outside_bounds(new, vmin, vmax, tol):
@@ -86,68 +132,4 @@ def grow_marks(ps, grid, marked):
     out = np.zeros(n, np.bool_)
     Ha, lo, hi = _support_rows(ps, grid)
     _grow(n, ps.x, grid.sorted(ps.x), lo, hi, Ha, np.ascontiguousarray(marked[grid.order]), out)
-    return out
-
-
-@njit(parallel=True, cache=True)
-def _shock(n_owned, x, v, c, xs, vs, cs, lo, hi, Ha, mach, out):
-    dim = x.shape[1]
-    for i in prange(n_owned):
-        H2 = Ha[i] * Ha[i]
-        hit = False
-        for k in range(lo.shape[1]):
-            for j in range(lo[i, k], hi[i, k]):
-                r2 = pair_r2(x, i, xs, j)
-                if r2 >= H2 or r2 == 0.0:
-                    continue
-                vr = 0.0
-                for a in range(dim):
-                    vr += (v[i, a] - vs[j, a]) * (x[i, a] - xs[j, a])
-                # approaching faster than mach x the smaller sound speed:
-                # -v_ab . r_ab / r > mach min(c_a, c_b), squared (vr < 0)
-                cm = mach * min(c[i], cs[j])
-                if vr < 0.0 and vr * vr > cm * cm * r2:
-                    hit = True
-                    break
-            if hit:
-                break
-        out[i] = hit
-
-
-def shock_marks(ps, grid, mach):
-    """Boolean over the owned particles: a shock within the support radius, i.e. some
-    neighbour b (r_ab < H_a, on ``grid``, halos included) approaches faster than
-    ``mach`` times the smaller of the two sound speeds, -v_ab . r_ab / r_ab > mach
-    min(c_a, c_b) (supersonic convergence across one support: a shock whose velocity
-    jump exceeds the pre-shock sound speed there, Mach > 1.77 for gamma = 1.4 if the
-    whole jump lies within the support; not a contact or a rarefaction)."""
-    n = ps.n_owned
-    out = np.zeros(n, np.bool_)
-    Ha, lo, hi = _support_rows(ps, grid)
-    _shock(n, ps.x, ps.v, ps.c, grid.sorted(ps.x), grid.sorted(ps.v), grid.sorted(ps.c),
-           lo, hi, Ha, float(mach), out)
-    return out
-
-
-@njit(parallel=True, cache=True)
-def _nearest(n_owned, x, xs, me, lo, hi, Ha, out):
-    for i in prange(n_owned):
-        best = Ha[i] * Ha[i]
-        for k in range(lo.shape[1]):
-            for j in range(lo[i, k], hi[i, k]):
-                if j == me[i]:
-                    continue
-                r2 = pair_r2(x, i, xs, j)
-                if r2 < best:
-                    best = r2
-        out[i] = np.sqrt(best)
-
-
-def nearest_distance(ps, grid):
-    """Distance from each owned particle to its nearest other particle (owned or halo,
-    on ``grid``), at most its support radius H_a (none nearer)."""
-    n = ps.n_owned
-    out = np.empty(n)
-    Ha, lo, hi = _support_rows(ps, grid)
-    _nearest(n, ps.x, grid.sorted(ps.x), grid.me, lo, hi, Ha, out)
     return out

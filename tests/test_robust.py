@@ -9,7 +9,7 @@ from psph.backends.cpu import build_grid
 from psph.config import METHOD_SETUP, resolve
 from psph.driver import Simulation, SimulationFailure
 from psph.particles import FLUID, ParticleSet
-from psph.robust import local_minmax, nearest_distance, outside_bounds, shock_marks
+from psph.robust import neighbourhood_scan, outside_bounds
 from psph.scenes import get_scene
 
 
@@ -33,7 +33,8 @@ def test_local_minmax_matches_brute_force():
     ps = ParticleSet(2, x=x, v=np.zeros((n, 2)), m=np.ones(n), e=rng.uniform(1, 2, n),
                      rho=rng.uniform(0.5, 3, n), H=H)
     g = build_grid(ps.x, ps.n_owned, H.max())
-    vmin, vmax = local_minmax(ps, g, ("rho", "e"))
+    vmin, vmax, shock, dmin = neighbourhood_scan(ps, g)
+    assert shock is None and dmin is None  # not asked for
     r = np.sqrt(((x[:, None, :] - x[None, :, :]) ** 2).sum(-1))
     within = r < H[:, None]
     for f, col in (("rho", 0), ("e", 1)):
@@ -129,10 +130,40 @@ def test_shock_marks_and_nearest_distance_match_brute_force():
     cm = np.minimum(c[:, None], c[None, :])
     for mach in (0.5, 1.0, 2.0):
         ref = (within & (vr < 0) & (-vr > mach * cm * r)).any(axis=1)
-        assert np.array_equal(shock_marks(ps, g, mach), ref)
+        vmin, vmax, shock, dmin = neighbourhood_scan(ps, g, True, mach, nearest=True)
+        assert np.array_equal(shock, ref)
         assert 0 < ref.sum() < n  # both outcomes occur
+        # the one walk gives the bounds too (rho and e constant here: 1)
+        assert np.array_equal(vmin, np.ones((n, 2))) and np.array_equal(vmax, vmin)
     ref = np.minimum(np.where(r > 0, r, np.inf).min(axis=1), H)
-    assert np.allclose(nearest_distance(ps, g), ref, rtol=1e-14, atol=0)
+    assert np.allclose(dmin, ref, rtol=1e-14, atol=0)
+    assert np.array_equal(neighbourhood_scan(ps, g, False, 0.0, nearest=True)[3], dmin)
+
+
+@pytest.mark.parametrize("scheme", ["KD", "DF"])
+def test_bounds_from_the_last_walk_are_the_step_start_bounds(scheme):
+    """The local bounds a step reads come from the walk at the end of the step before
+    (``_mood_apriori``): through a whole run with snapshots, retries allowed, they equal
+    bounds computed afresh on the state and grid the step starts from."""
+    hits = []
+
+    class Checked(Simulation):
+        def _mood_bounds(self):
+            at, cached = self._mood_bounds_next
+            got = super()._mood_bounds()
+            if at == self.step_no and cached is not None and got is cached:
+                fresh = neighbourhood_scan(self.ps, self.backend.grid)
+                assert np.array_equal(got[0], self.ps.id[:self.ps.n_owned])
+                assert np.array_equal(got[1], fresh[0]) and np.array_equal(got[2], fresh[1])
+                hits.append(self.step_no)
+            return got
+
+    cls = get_scene("sod")
+    cfg = resolve(cls, {}, {"progress": "false", "n_sph": "200", "t_end": "0.03",
+                            "snap_dt": "0.01", "scheme": scheme})
+    s = Checked(cls(cfg), cfg).run()
+    assert s["failed"] is None
+    assert len(hits) >= s["steps"] - 1  # every step but possibly the first
 
 
 def test_apriori_marks_take_the_base_force_on_the_run_density():
