@@ -170,6 +170,10 @@ RUN_PARAMS = (
            "whose nearest neighbour is closer than this fraction of its spacing (m_a / "
            "rho_a)^(1/d) (pairing or crossing particles, which DF's pressure force, a "
            "difference of p, does not push apart) takes the base pass's KD force (0: off)"),
+    Param("mood_apriori_rho", "base", "mood, scheme DF: the density of a particle marked a "
+          "priori (mood_shock, mood_pair): base = the base pass's (CkO2), as for one marked by "
+          "the check, so that its force and its density come from one kernel; run = the "
+          "run's kernel's", str, choices=("base", "run")),
     Param("mood_passes", 2, "mood: at most this many recomputations of a step (marks "
           "accumulate)", int, minimum=1),
     nonneg("s_floor", 0.0, "DF regularisation: S_a floored at s_floor * rho_a (0: off)"),

@@ -804,10 +804,10 @@ class Simulation:
 
     def _mood_density(self) -> None:
         """Called from _check_state in a step that recomputes some particles: for those
-        whose density the base pass gives too (``_mood_dens``: marked by a check), the
-        base pass's density (and zeta), then the EOS; particles marked a priori keep
-        the run's density (one density, hence one pressure, per particle at a shock or
-        contact whichever pass gives its force)."""
+        whose density the base pass gives too, the base pass's density (and zeta), then
+        the EOS. Those are the particles marked by a check (``_mood_dens``) and, with
+        mood_apriori_rho = base, those marked a priori too (their force and density from
+        one kernel); with run, a particle marked a priori keeps the run's density."""
         ps, n = self.ps, self.ps.n_owned
         force = np.isin(ps.id[:n], self._mood_mask)
         if not force.any():
@@ -817,7 +817,10 @@ class Simulation:
         bb = self.base_backend  # the run's grid (and, adaptive, its search radius and bracket)
         bb.grid, bb.h_search = self.backend.grid, getattr(self.backend, "h_search", None)
         bb.grow = getattr(self.backend, "grow", 0.0)
-        dens = np.isin(ps.id[:n], self._mood_dens) if self._mood_dens is not None else force
+        if self._mood_dens is None or self.cfg.mood_apriori_rho == "base":
+            dens = force
+        else:
+            dens = np.isin(ps.id[:n], self._mood_dens)
         if not dens.any():
             return
         keep = {k: getattr(ps, k)[:n].copy() for k in ("rho", "H", "zeta")}

@@ -166,10 +166,13 @@ def test_bounds_from_the_last_walk_are_the_step_start_bounds(scheme):
     assert len(hits) >= s["steps"] - 1  # every step but possibly the first
 
 
-def test_apriori_marks_take_the_base_force_on_the_run_density():
-    """A particle marked a priori (``_mood_mask`` without ``_mood_dens``) keeps the run's
-    C4O4 density and takes the base pass's force (KD, C4O2) on that state."""
-    sim = make("sod", kernel="C4O4", scheme="DF", n_sph=400, dt=4e-4, h_mode="fixed")
+@pytest.mark.parametrize("rho_from", ["run", "base"])
+def test_apriori_marks_take_the_base_force(rho_from):
+    """A particle marked a priori (``_mood_mask`` without ``_mood_dens``) takes the base
+    pass's force (KD, C4O2) on its density: with mood_apriori_rho = run the run's C4O4
+    density, with base the base pass's (as a particle marked by the check)."""
+    sim = make("sod", kernel="C4O4", scheme="DF", n_sph=400, dt=4e-4, h_mode="fixed",
+               mood_apriori_rho=rho_from)
     for _ in range(5):
         sim.step(sim.dt_next)
     ps, n = sim.ps, sim.ps.n_owned
@@ -179,9 +182,15 @@ def test_apriori_marks_take_the_base_force_on_the_run_density():
     sim._mood_mask, sim._mood_dens = ps.id[:n].copy(), np.zeros(0, np.int64)
     sim.evaluate(migrate=True)
     sim._mood_mask = sim._mood_cur = sim._mood_dens = None
-    assert np.array_equal(ps.rho[:n], rho_ho)
+    rho_mood = ps.rho[:n].copy()
     dv, de = ps.dv[:n].copy(), ps.de[:n].copy()
-    sim.base_backend.rhs(ps)  # the base pass on the same state and grid
+    sim.base_backend.density(ps)  # the base pass on the same state and grid
+    rho_base = ps.rho[:n].copy()
+    assert not np.allclose(rho_base[fl], rho_ho[fl], rtol=1e-6, atol=0)
+    assert np.array_equal(rho_mood, rho_ho if rho_from == "run" else rho_base)
+    ps.rho[:n] = rho_mood
+    sim.backend.eos(ps)
+    sim.base_backend.rhs(ps)
     assert np.array_equal(dv[fl], ps.dv[:n][fl]) and np.array_equal(de[fl], ps.de[:n][fl])
     assert not np.allclose(dv[fl], dv_ho[fl], rtol=1e-6, atol=0)
 
