@@ -170,10 +170,6 @@ RUN_PARAMS = (
            "whose nearest neighbour is closer than this fraction of its spacing (m_a / "
            "rho_a)^(1/d) (pairing or crossing particles, which DF's pressure force, a "
            "difference of p, does not push apart) takes the base pass's KD force (0: off)"),
-    nonneg("mood_pair_hold", 0.0, "mood, scheme DF: a particle marked a priori stays marked "
-           "for the next step while its nearest neighbour is closer than this fraction of "
-           "its spacing (a pair is held in the KD force until it has separated; 0 or <= "
-           "mood_pair: off)"),
     Param("mood_apriori_rho", "base", "mood, scheme DF: the density of a particle marked a "
           "priori (mood_shock, mood_pair): base = the base pass's (CkO2), as for one marked by "
           "the check, so that its force and its density come from one kernel; run = the "

@@ -706,12 +706,6 @@ class Simulation:
         if pair > 0:  # both particles of a close pair, not grown
             spacing = (ps.m[:n] / ps.rho[:n]) ** (1.0 / ps.dim)
             s = fl & (dmin < pair * spacing)
-            hold = cfg.get("mood_pair_hold", 0)
-            if hold > pair and len(self._mood_carry_f):
-                # a particle marked a priori in the last step stays marked until its
-                # nearest neighbour is mood_pair_hold spacings away (the KD force
-                # separates a pair; DF's does not hold it apart)
-                s |= fl & (dmin < hold * spacing) & np.isin(ps.id[:n], self._mood_carry_f)
             self.mood_why["pair"] += self._mood_any(s.any())
             ids = np.union1d(ids, ps.id[:n][s])
         return ids
