@@ -1,6 +1,7 @@
 """Run every registered scene on its own defaults (optionally at reduced size) and print a
 table: survived to t_end or failed (with the message's first words), steps, wall seconds,
-the DF fallback fraction, step retries, and the scene's first error metric.
+the DF fallback fraction (KD form inside DF's loop), the mood fraction (particle-steps
+recomputed by the base pass), step retries, and the scene's first error metric.
 
     python tools/scene_defaults.py            # full size (shu_osher: tens of minutes)
     python tools/scene_defaults.py --quick    # the reduced sizes of tests/test_scene_defaults.py
@@ -42,7 +43,8 @@ def run_scene(name, sets):
     metric = next((f"{k} = {m[k]:.3g}" for k in FIRST_METRIC if k in m), "")
     return {"scene": name, "status": "ok", "steps": s["steps"], "wall_s": time.perf_counter() - t0,
             "kernel": s["kernel"], "scheme": s["scheme"], "h_mode": s["config"]["h_mode"],
-            "fallback": s.get("df_fallback_fraction", 0.0), "retries": len(s.get("retries", [])),
+            "fallback": s.get("df_fallback_fraction", 0.0), "mood": s.get("mood_fraction"),
+            "retries": len(s.get("retries", [])),
             "metric": metric, "n": s["n_particles"]}
 
 
@@ -51,15 +53,17 @@ def main():
     ap.add_argument("--quick", action="store_true", help="reduced sizes")
     ap.add_argument("--scenes", default=",".join(sorted(SCENES)))
     args = ap.parse_args()
-    print("| scene | scheme kernel h_mode | N | status | steps | wall s | DF fallback | retries | error |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| scene | scheme kernel h_mode | N | status | steps | wall s | DF fallback | mood | retries | error |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.scenes.split(","):
         r = run_scene(name, QUICK.get(name, {}) if args.quick else {})
         if r["status"] != "ok":
-            print(f"| {name} | | | {r['status']} | | {r['wall_s']:.1f} | | | |", flush=True)
+            print(f"| {name} | | | {r['status']} | | {r['wall_s']:.1f} | | | | |", flush=True)
             continue
         print(f"| {name} | {r['scheme']} {r['kernel']} {r['h_mode']} | {r['n']} | ok | {r['steps']} | "
-              f"{r['wall_s']:.1f} | {r['fallback']:.3g} | {r['retries']} | {r['metric']} |", flush=True)
+              f"{r['wall_s']:.1f} | {r['fallback']:.3g} | "
+              f"{'off' if r['mood'] is None else format(r['mood'], '.3g')} | {r['retries']} | "
+              f"{r['metric']} |", flush=True)
 
 
 if __name__ == "__main__":
