@@ -170,6 +170,17 @@ RUN_PARAMS = (
            "whose nearest neighbour is closer than this fraction of its spacing (m_a / "
            "rho_a)^(1/d) (pairing or crossing particles, which DF's pressure force, a "
            "difference of p, does not push apart) takes the base pass's KD force (0: off)"),
+    nonneg("mood_pair_grow", 1, "mood, scheme DF: the mood_pair marks are grown by this many "
+           "supports, as mood_grow grows the others: the particles around a close pair (the "
+           "ones whose DF pressure-difference force drives it together, as the hot particles "
+           "at a wall) take the KD form with it, so that its KD repulsion acts between "
+           "particles of one form and the KD/DF boundary lies outside the disordered patch "
+           "(0: the pair only)", int),
+    Param("mood_pair_rho", "max", "mood, scheme DF: the density of the spacing in the "
+          "mood_pair test: own = the particle's (m_a / rho_a)^(1/d); max = the largest "
+          "density within its support (the spacing of the densest gas there, so that the "
+          "dense side of a contact or density jump, whose smoothed rho_a lies between the "
+          "two sides, is not taken for pairs)", str, choices=("own", "max")),
     Param("mood_apriori_rho", "base", "mood, scheme DF: the density of a particle marked a "
           "priori (mood_shock, mood_pair): base = the base pass's (CkO2), as for one marked by "
           "the check, so that its force and its density come from one kernel; run = the "

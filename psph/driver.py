@@ -672,9 +672,10 @@ class Simulation:
         evaluation's grid (its evaluations take the base pass's force there from its
         start, no redo), scheme DF: a shock within the support (mood_shock: a neighbour approaching
         faster than mood_shock min(c_a, c_b); grown by mood_grow supports), or a
-        neighbour nearer than mood_pair (m_a / rho_a)^(1/d) (particles pairing or
-        crossing; DF's pressure force, a difference of p, does not push apart
-        two particles of equal pressure, the base KD pass does; not grown). Empty where
+        neighbour nearer than mood_pair (m_a / rho)^(1/d), rho the largest density within
+        the support (mood_pair_rho = max; own: rho_a) (particles pairing or crossing; DF's
+        pressure force, a difference of p, does not push apart two particles of equal
+        pressure, the base KD pass does; grown by mood_pair_grow supports). Empty where
         both are off or the grid is gone. The same walk gives the next step's local
         bounds (``_mood_bounds_next``: the state the next step starts from)."""
         cfg, ps, n = self.cfg, self.ps, self.ps.n_owned
@@ -693,8 +694,9 @@ class Simulation:
         if not (shock > 0 or pair > 0 or bounds):
             return np.zeros(0, np.int64)
         from .robust import neighbourhood_scan
-        vmin, vmax, near_shock, dmin = neighbourhood_scan(ps, g, bounds, max(shock, 0.0),
-                                                          pair > 0)
+        pair_max = pair > 0 and cfg.get("mood_pair_rho", "max") == "max"
+        vmin, vmax, near_shock, dmin = neighbourhood_scan(ps, g, bounds or pair_max,
+                                                          max(shock, 0.0), pair > 0)
         if bounds:
             self._mood_bounds_next = (self.step_no, (ps.id[:n].copy(), vmin, vmax))
         fl = ps.kind[:n] == FLUID
@@ -703,11 +705,12 @@ class Simulation:
             s = fl & near_shock
             self.mood_why["shock"] += self._mood_any(s.any())
             ids = self._mood_grow(ps.id[:n][s], cfg.mood_grow)
-        if pair > 0:  # both particles of a close pair, not grown
-            spacing = (ps.m[:n] / ps.rho[:n]) ** (1.0 / ps.dim)
+        if pair > 0:  # both particles of a close pair, grown by mood_pair_grow
+            rho_sp = vmax[:, 0] if pair_max else ps.rho[:n]
+            spacing = (ps.m[:n] / rho_sp) ** (1.0 / ps.dim)
             s = fl & (dmin < pair * spacing)
             self.mood_why["pair"] += self._mood_any(s.any())
-            ids = np.union1d(ids, ps.id[:n][s])
+            ids = np.union1d(ids, self._mood_grow(ps.id[:n][s], cfg.get("mood_pair_grow", 1)))
         return ids
 
     def _mood_troubled(self, collected, bounds):

@@ -250,3 +250,27 @@ def test_most_particles_thin_is_said_once():
             assert sim.mood_count > 0.5 * sim.mood_evals
         else:
             assert sim.mood_count == 0
+
+
+def test_pair_marks_spacing_of_the_densest_neighbour():
+    """Sod DF: at the start the dense side of the density jump has a smoothed rho_a
+    between the two sides, so its own spacing (m_a / rho_a) is too wide and a regular
+    neighbour reads as a close pair (mood_pair_rho = own); the spacing of the densest
+    gas within the support (max) marks none."""
+    sets = dict(scheme="DF", t_end=0.003)
+    assert make("sod", mood_pair_rho="own", **sets).run()["mood_marks"]["pair"] > 0
+    assert make("sod", mood_pair_rho="max", **sets).run()["mood_marks"]["pair"] == 0
+
+
+def test_noh_df_pair_marks_grown():
+    """Planar Noh, DF C6O4: with the close-pair marks alone (mood_pair_grow = 0) the
+    hot particles at the wall, DF, push their cold neighbours into pairs (no
+    repulsion at equal p), the wall overheats and L1(rho) is about 0.47; with the pair
+    marks grown by a support the wall takes the KD form as a whole (about 0.20, as KD
+    C6O2) and momentum is kept to rounding."""
+    sets = dict(scheme="DF", kernel="C6O4")
+    s0 = make("noh", mood_pair_grow=0, mood_pair_rho="own", **sets).run()
+    s1 = make("noh", **sets).run()
+    assert s0["metrics"]["L1_rho"] > 0.3
+    assert s1["failed"] is None and s1["metrics"]["L1_rho"] < 0.22
+    assert abs(s1["metrics"]["conservation"]["momentum_change"][0]) < 1e-10
