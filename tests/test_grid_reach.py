@@ -7,7 +7,7 @@ import copy
 import numpy as np
 import pytest
 
-from psph.backends.cpu import _cut_rows, build_grid
+from psph.backends.cpu import build_grid
 
 from test_adaptive import adaptive_cfg, cloud, evaluate
 from psph.particles import ParticleSet
@@ -33,9 +33,6 @@ def test_cut_rows_keep_every_pair(dim):
     R = rng.uniform(0.01, 0.2, 300)
     lo, hi = g.reach(x[:300], R)
     assert (hi - lo).sum() < 0.7 * (g.hi - g.lo).sum()  # the cut drops candidates
-    lo2, hi2 = np.empty_like(g.lo), np.empty_like(g.hi)  # the row-by-row search (2D, 3D)
-    _cut_rows(x, g.xs0, g.lo, g.hi, R, lo2, hi2)
-    assert np.array_equal(lo, lo2) and np.array_equal(hi, hi2)  # (1D: one search per end)
     xs = x[g.order]
     for i in range(300):
         for k in range(g.lo.shape[1]):

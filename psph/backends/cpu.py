@@ -134,13 +134,6 @@ class Grid:
             return self.lo, self.hi
         if self._cut is not None and np.all(R <= self._cut[0]):
             return self._cut[1], self._cut[2]  # a superset: the distance test does the rest
-        if self.lo.shape[1] == 1:  # 1D: xs0 is sorted as a whole, one search per end
-            n = self.lo.shape[0]
-            xi = x[:n, 0]
-            r = R * (1.0 + 1e-12) + 1e-14 * np.abs(xi)  # the padding of _cut_rows
-            lo2 = np.maximum(self.lo, np.searchsorted(self.xs0, xi - r, "left")[:, None])
-            hi2 = np.minimum(self.hi, np.searchsorted(self.xs0, xi + r, "right")[:, None])
-            return lo2, np.maximum(hi2, lo2)
         lo2, hi2 = np.empty_like(self.lo), np.empty_like(self.hi)
         _cut_rows(x, self.xs0, self.lo, self.hi, np.ascontiguousarray(R, dtype=np.float64),
                   lo2, hi2)
