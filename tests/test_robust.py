@@ -140,8 +140,13 @@ def test_shock_marks_and_nearest_distance_match_brute_force():
     assert np.array_equal(neighbourhood_scan(ps, g, False, 0.0, nearest=True)[3], dmin)
 
 
-@pytest.mark.parametrize("scheme", ["KD", "DF"])
-def test_bounds_from_the_last_walk_are_the_step_start_bounds(scheme):
+@pytest.mark.parametrize("scene,scheme,sets", [
+    ("sod", "KD", {"n_sph": "200", "t_end": "0.03"}),
+    ("sod", "DF", {"n_sph": "200", "t_end": "0.03"}),
+    # converging at t = 0: a priori marks of the initial state, whose re-evaluation
+    # before step 1 changes the state the first bounds were taken on
+    ("noh", "DF", {"n_sph": "200", "t_end": "0.03"})])
+def test_bounds_from_the_last_walk_are_the_step_start_bounds(scene, scheme, sets):
     """The local bounds a step reads come from the walk at the end of the step before
     (``_mood_apriori``): through a whole run with snapshots, retries allowed, they equal
     bounds computed afresh on the state and grid the step starts from."""
@@ -158,9 +163,8 @@ def test_bounds_from_the_last_walk_are_the_step_start_bounds(scheme):
                 hits.append(self.step_no)
             return got
 
-    cls = get_scene("sod")
-    cfg = resolve(cls, {}, {"progress": "false", "n_sph": "200", "t_end": "0.03",
-                            "snap_dt": "0.01", "scheme": scheme})
+    cls = get_scene(scene)
+    cfg = resolve(cls, {}, {"progress": "false", "snap_dt": "0.01", "scheme": scheme, **sets})
     s = Checked(cls(cfg), cfg).run()
     assert s["failed"] is None
     assert len(hits) >= s["steps"] - 1  # every step but possibly the first
