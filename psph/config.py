@@ -195,8 +195,9 @@ RUN_PARAMS = (
     nonneg("rebalance_every", 0, "steps between load-balance checks under MPI (0: never)", int),
     Param("rebalance_threshold", 1.05, "rebalance when max/mean particle load exceeds this "
           "(1: at every check)", float, minimum=1.0),
-    Param("gpu_dtype", "float64", "GPU arithmetic: float64 or float32 (positions stay float64)",
-          str, choices=("float64", "float32")),
+    Param("gpu_dtype", "float64", "GPU arithmetic: float64, float32, or mixed (pair "
+          "arithmetic float32 relative to particle a, sums and particle data float64; "
+          "positions stay float64)", str, choices=("float64", "float32", "mixed")),
     Param("gpu_nsub", 2, "GPU grid cells per H (2: fewer candidates; 1: the CPU grid, same sums)",
           int, choices=(1, 2)),
     Param("gpu_lists", False, "GPU, h_mode = adaptive: per-particle neighbour lists from the "

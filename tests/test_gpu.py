@@ -11,7 +11,9 @@
                default grid of cells H / 2, the order of the sums); bit-identical with
                nsub=1, fmad=False;
       float32: the tolerances FLOAT32_TOL below, a few times the errors measured on an
-               H100 (tools/NOTES.md, "GPU backend").
+               H100 (tools/NOTES.md, "GPU backend");
+      mixed:   (pair arithmetic float32 relative to particle a, sums float64) within
+               MIXED_TOL = 1e-6 per field, fixed and adaptive H.
     The grid works, with O(N) memory, for a set with two particles far away.
 Measured errors are written to $PSPH_GPU_REPORT (JSON) when that variable is set.
 """
@@ -45,6 +47,10 @@ FLOAT64_TOL = 1e-12
 _F32 = {"rho": 1e-5, "p": 1e-5, "c": 1e-5, "vsig": 5e-6, "S": 1e-6}
 FLOAT32_TOL = {"KD": {**_F32, "dv": 3e-5, "de": 3e-5},
                "DF": {**_F32, "dv": 1e-2, "de": 1e-2}}
+#: gpu_dtype = mixed against numba's float64 (the target of the mode: float32 pair terms,
+#: 6e-8 each, summed in float64; a difference formed in float32, or a sum kept in it,
+#: gives 1e-5 and more on these sets)
+MIXED_TOL = 1e-6
 REPORT = {}
 
 
@@ -78,6 +84,7 @@ def _compile_cases(dim, scheme):
     cases += [(kernels[0], av, ac, "float64") for av, ac in ((True, False), (False, True),
                                                             (False, False))]
     cases += [(kernels[0], True, True, "float32"), (kernels[0], False, False, "float32")]
+    cases += [(kernels[1], True, True, "mixed"), (kernels[2], False, False, "mixed")]
     return cases
 
 
@@ -128,7 +135,7 @@ def test_every_kernel_dim_scheme_is_compiled():
     seen = {(s, k) for d in (1, 2, 3) for s in SCHEMES for k, *_ in _compile_cases(d, s)}
     assert len(seen) == 2 * 9
     flags = {(av, ac, dt) for d in (1, 2, 3) for s in SCHEMES for _, av, ac, dt in _compile_cases(d, s)}
-    assert len(flags) == 6
+    assert len(flags) == 8
 
 
 def test_sources_take_coefficients_from_kernels():
@@ -319,6 +326,37 @@ def test_float32_within_tolerance(dim, scheme):
         assert not bad, (kernel, bad)
 
 
+def test_mixed_sources_keep_sums_and_records_float64():
+    """dtype = mixed: sorted records and sums double, the pair arithmetic float; the
+    other dtypes have one type for both."""
+    for dt, (real, preal) in {"float64": ("double", "double"), "float32": ("float", "float"),
+                              "mixed": ("double", "float")}.items():
+        src = gpu.build_sources(3, "C4O4", "DF", True, True, dt)["rhs"]
+        assert f"typedef {real} real;" in src and f"typedef {preal} preal;" in src
+    with pytest.raises(ValueError, match="allowed: float64, float32, mixed"):
+        gpu.build_sources(3, "C4O4", "DF", True, True, "half")
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_mixed_within_1e6(dim, scheme):
+    """gpu_dtype = mixed against numba's float64 within MIXED_TOL, fixed and adaptive H
+    (DF's KD fallback off, as for float32: a threshold that a rounding flips)."""
+    off = {"df_kd_jump": 0.0, "df_kd_s": 0.0}
+    for i, kernel in enumerate(("C2O2", "C4O4", "C6O6")):
+        err, *_ = _run_both(dim, kernel, scheme, seed=11 * dim + i, dtype="mixed",
+                            cfg_over=off)
+        REPORT[f"mixed {dim}D {scheme} {kernel}"] = err
+        bad = _checked(err, dict.fromkeys(err, MIXED_TOL))
+        assert not bad, (kernel, bad)
+        err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i,
+                                 cfg_over=off, dtype="mixed")
+        REPORT[f"mixed adaptive {dim}D {scheme} {kernel}"] = err
+        bad = _checked(err, dict.fromkeys(err, MIXED_TOL))
+        assert not bad, ("adaptive", kernel, bad)
+
+
 @needs_gpu
 def test_cupy_arrays_stay_on_device():
     """A ParticleSet holding cupy arrays: results land in its cupy arrays, equal to the
@@ -506,6 +544,8 @@ def test_adaptive_sources_compile():
                 gpu.compile_sources(dim, kernel, scheme, True, True, "float64", adaptive=True)
                 gpu.compile_sources(dim, kernel, scheme, True, True, "float32", adaptive=True,
                                     av_kernel="base")
+                gpu.compile_sources(dim, kernel, scheme, True, True, "mixed", adaptive=True,
+                                    av_kernel="base", av_switch=kernel == "C6O4")
 
 
 # -- the per-particle AV switch (av_switch = balsara) -----------------------------------

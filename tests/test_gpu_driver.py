@@ -18,7 +18,12 @@ whole time loop runs on the device (neighbour grid, integrator, halos, snapshots
   * float32 (gpu_dtype = float32), KD: the Sod L1 errors within 1 % of float64 and the
     contact overshoot within 0.01 (float32 rounds at 6e-8; a 1 % change of an L1 error
     is below the tables' 3 digits, and a float32 bug, e.g. positions cast to float32
-    (1e-7 of the box, 1e-4 of a particle spacing), changes them by far more).
+    (1e-7 of the box, 1e-4 of a particle spacing), changes them by far more);
+  * mixed (gpu_dtype = mixed), KD and DF: the Sod L1 errors within 1e-3 relative of
+    float64. One evaluation agrees to 1e-6 (tests/test_gpu.py); over 2000 steps through
+    the shock differences grow about 1e4-fold (float64's 1e-16 rounding gives 1.4e-12
+    above), so the pair terms' 6e-8 are expected to give ~6e-4; a sum or difference
+    kept in float32 gives float32's percent-level changes.
 Every measured difference goes to $PSPH_GPU_REPORT_DRIVER (JSON) when it is set
 (tools/gpu_check.sh prints them).
 """
@@ -180,3 +185,13 @@ def test_float32_within_tolerance():
     REPORT["driver sod KD float32"] = {"metrics": md}
     assert max(md.values()) < 0.01, md
     assert abs(m32["contact_p_overshoot"] - m64["contact_p_overshoot"]) < 0.01
+
+
+@pytest.mark.parametrize("scheme", ["KD", "DF"])
+def test_mixed_within_tolerance(scheme):
+    sm, _ = simulate("sod", "gpu", scheme=scheme, gpu_dtype="mixed")
+    s64, _ = simulate("sod", "cpu", scheme=scheme)
+    assert sm["failed"] is None
+    md = metric_diff(sm["metrics"], s64["metrics"], ("L1_rho", "L1_v", "L1_p", "L1_e"))
+    REPORT[f"driver sod {scheme} mixed"] = {"metrics": md}
+    assert max(md.values()) < 1e-3, md

@@ -24,6 +24,11 @@ VARIANTS = {
     "adaptive-KD-lists": {"scheme": "KD", "gpu_lists": "true"},
     "adaptive-DF": {"scheme": "DF", "gpu_lists": "false"},
     "adaptive-DF-lists": {"scheme": "DF", "gpu_lists": "true"},
+    # gpu_dtype = mixed: pair arithmetic float32 relative to particle a, sums float64
+    "fixed-KD-mixed": {"h_mode": "fixed", "scheme": "KD", "gpu_dtype": "mixed"},
+    "adaptive-KD-mixed": {"scheme": "KD", "gpu_lists": "false", "gpu_dtype": "mixed"},
+    "adaptive-KD-lists-mixed": {"scheme": "KD", "gpu_lists": "true", "gpu_dtype": "mixed"},
+    "adaptive-DF-mixed": {"scheme": "DF", "gpu_lists": "false", "gpu_dtype": "mixed"},
 }
 STAGES = ("neighbours", "density", "rhs", "halos", "halos_rho", "eos", "dt")
 

@@ -35,6 +35,11 @@ do this) or cupy (everything stays on the device; no host copy but a few scalars
 step: the bounding box and the number of occupied cells). The ParticleSet's arrays are
 always float64; ``dtype="float32"`` makes the sorted copies and the pair arithmetic
 float32 (positions stored relative to the box corner), the results are float64 arrays.
+``dtype="mixed"``: sorted copies, sums over pairs and everything per particle in
+float64, the pair arithmetic in float32 (r_ab, v_ab, p_a - p_b and e_a - e_b formed in
+float64 and rounded: the geometry relative to particle a), so the neighbour sets are
+those of float64 up to pairs within one float32 rounding of the support radius, whose
+kernel values are ~0.
 
 Agreement with the numba backend (tests/test_gpu.py): float64 to rounding: the CUDA
 compiler contracts a * b + c to fused multiply-adds, numba does not, and NSUB = 2 sums
@@ -61,7 +66,9 @@ SOURCE_FILES = {
     "DF": _SCHEMES_DIR / "df.cu",
 }
 COMMON_HEADER = _SCHEMES_DIR / "common.cuh"
-DTYPES = {"float64": "double", "float32": "float"}
+#: dtype -> (real: sorted copies and sums, preal: pair arithmetic)
+DTYPES = {"float64": ("double", "double"), "float32": ("float", "float"),
+          "mixed": ("double", "float")}
 BLOCK = 128  # threads per block of every kernel
 
 
@@ -82,8 +89,9 @@ def _inline_common(text: str) -> str:
 
 
 def _c_list(coefs) -> str:
-    # repr(float) round-trips exactly; R() casts to the float type at compile time
-    return "{" + ", ".join(f"R({float(c)!r})" for c in coefs) + "}"
+    # repr(float) round-trips exactly; PR() casts to the pair arithmetic's type at
+    # compile time (the kernel polynomials are evaluated in it)
+    return "{" + ", ".join(f"PR({float(c)!r})" for c in coefs) + "}"
 
 
 def _prefix(dim, nsub=2, dtype=None, kernel=None, av=None, ac=None, compact=False,
@@ -103,7 +111,9 @@ def _prefix(dim, nsub=2, dtype=None, kernel=None, av=None, ac=None, compact=Fals
     if dtype is not None:
         if dtype not in DTYPES:
             raise ValueError(f"dtype={dtype!r}; allowed: {', '.join(DTYPES)}")
-        lines += [f"typedef {DTYPES[dtype]} real;",
+        lines += [f"typedef {DTYPES[dtype][0]} real;",
+                  f"typedef {DTYPES[dtype][1]} preal;",
+                  f"#define MIXED {1 if dtype == 'mixed' else 0}",
                   f"#define SHIFT_X {1 if dtype == 'float32' else 0}",
                   f"#define BLOCK {BLOCK}",
                   f"#define NB_COMPACT {1 if compact else 0}",
@@ -285,8 +295,8 @@ class GPUBackend:
 
     Options (measured on an H100, tools/NOTES.md "GPU backend"; the defaults are the
     fastest there):
-    ``dtype``  "float64" (default; ``cfg.gpu_dtype`` if the config declares it) or
-               "float32".
+    ``dtype``  "float64" (default; ``cfg.gpu_dtype`` if the config declares it),
+               "float32" or "mixed" (see the module doc).
     ``nsub``   cells per H: 2 (default; about 290 candidates per particle instead of 520
                in 3D) or 1 (the numba backend's grid: the same sums in the same order).
     ``compact`` neighbour walk with per-lane lists (see common.cuh); False (default) is
@@ -319,7 +329,9 @@ class GPUBackend:
         self.scheme_name = cfg.scheme
         self.dtype = dtype or getattr(cfg, "gpu_dtype", "float64")
         self.nsub = int(nsub or getattr(cfg, "gpu_nsub", 2))
-        self.real = np.float64 if self.dtype == "float64" else np.float32
+        if self.dtype not in DTYPES:
+            raise ValueError(f"gpu_dtype={self.dtype!r}; allowed: {', '.join(DTYPES)}")
+        self.real = np.float32 if self.dtype == "float32" else np.float64
         self.dim = kernel.dim
         self.n, self.sigma, self.qc, self.gc = kernel.packed()
         d = kernel.dim

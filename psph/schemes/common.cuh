@@ -8,7 +8,11 @@
 //
 // This file is not compiled alone: psph.backends.gpu.build_sources() puts a prefix
 // before it that defines, as compile-time constants,
-//     real            double (default) or float: the arithmetic and sorted-copy type
+//     real            double (default) or float: the sorted-copy and sum type
+//     preal           the pair arithmetic type: real, or float with real = double
+//                     (dtype = mixed, MIXED 1): differences of particle values (r_ab,
+//                     v_ab, p_a - p_b, e_a - e_b) are formed in double and rounded, the
+//                     kernels and pair terms are float, the sums over pairs double
 //     DIM             1, 2 or 3
 //     KERNEL_N        exponent n of (1 - q)
 //     KERNEL_NQ, KERNEL_QC   number and list {c0, c1, ...} of Q's coefficients
@@ -37,6 +41,7 @@
 #pragma once
 
 #define R(x) ((real)(x))
+#define PR(x) ((preal)(x))  // a constant of the pair arithmetic
 #define FROZEN 1  // psph.particles.FROZEN
 
 typedef long long i64;
@@ -60,57 +65,57 @@ __device__ __forceinline__ double pmin(double a, double b) { return fmin(a, b); 
 __device__ __forceinline__ float pmin(float a, float b) { return fminf(a, b); }
 
 template <int NC, int NPOW>
-__device__ __forceinline__ real wendland_poly(real q, const real (&c)[NC])
+__device__ __forceinline__ preal wendland_poly(preal q, const preal (&c)[NC])
 {
     // (1 - q)^NPOW P(q), P's coefficients c lowest power first (Horner, then the power
     // by repeated multiplication: the numba loops' order)
-    real poly = c[NC - 1];
+    preal poly = c[NC - 1];
 #pragma unroll
     for (int k = NC - 2; k >= 0; --k)
         poly = poly * q + c[k];
-    const real t = R(1.0) - q;
-    real tn = R(1.0);
+    const preal t = PR(1.0) - q;
+    preal tn = PR(1.0);
 #pragma unroll
     for (int k = 0; k < NPOW; ++k)
         tn *= t;
     return tn * poly;
 }
 
-__device__ __forceinline__ real kernel_w(real q)
+__device__ __forceinline__ preal kernel_w(preal q)
 {
     // sigma^-1 H^d W: (1 - q)^n Q(q)
-    const real qc[KERNEL_NQ] = KERNEL_QC;
+    const preal qc[KERNEL_NQ] = KERNEL_QC;
     return wendland_poly<KERNEL_NQ, KERNEL_N>(q, qc);
 }
 
-__device__ __forceinline__ real kernel_f(real q)
+__device__ __forceinline__ preal kernel_f(preal q)
 {
     // sigma^-1 H^(d+2) dW/dr / r: (1 - q)^(n-1) G(q)
-    const real gc[KERNEL_NG] = KERNEL_GC;
+    const preal gc[KERNEL_NG] = KERNEL_GC;
     return wendland_poly<KERNEL_NG, KERNEL_N - 1>(q, gc);
 }
 
 #ifdef KERNEL_NQB  // adaptive: the base kernel CkO2 (same n and sigma)
-__device__ __forceinline__ real kernel_w_base(real q)
+__device__ __forceinline__ preal kernel_w_base(preal q)
 {
-    const real qc[KERNEL_NQB] = KERNEL_QCB;
+    const preal qc[KERNEL_NQB] = KERNEL_QCB;
     return wendland_poly<KERNEL_NQB, KERNEL_N>(q, qc);
 }
 
-__device__ __forceinline__ real kernel_f_base(real q)
+__device__ __forceinline__ preal kernel_f_base(preal q)
 {
-    const real gc[KERNEL_NGB] = KERNEL_GCB;
+    const preal gc[KERNEL_NGB] = KERNEL_GCB;
     return wendland_poly<KERNEL_NGB, KERNEL_N - 1>(q, gc);
 }
 #endif
 
 #ifdef KERNEL_NGA  // rhs modules only
-__device__ __forceinline__ real kernel_f_av(real q)
+__device__ __forceinline__ preal kernel_f_av(preal q)
 {
     // kernel_f with gc_av, the gradient the AV and AC terms use: the kernel's own
     // (av_kernel = same) or that of its positive base kernel CkO2 (av_kernel = base;
     // same n and sigma)
-    const real gc[KERNEL_NGA] = KERNEL_GCA;
+    const preal gc[KERNEL_NGA] = KERNEL_GCA;
     return wendland_poly<KERNEL_NGA, KERNEL_N - 1>(q, gc);
 }
 #endif
@@ -120,12 +125,12 @@ __device__ __forceinline__ real kernel_f_av(real q)
 // with the kernel's own G, the base kernel's or the AV kernel's (psph.schemes.common.
 // kernel_f_h, same order of operations)
 #define KERNEL_F_H(NAME, FN)                                                        \
-    __device__ __forceinline__ real NAME(real r, real h, real sigma)                \
+    __device__ __forceinline__ preal NAME(preal r, preal h, preal sigma)            \
     {                                                                               \
         if (r >= h)                                                                 \
-            return R(0.0);                                                          \
-        const real inv = R(1.0) / h;                                                \
-        real nf = sigma * inv * inv;                                                \
+            return PR(0.0);                                                         \
+        const preal inv = PR(1.0) / h;                                              \
+        preal nf = sigma * inv * inv;                                               \
         for (int k = 0; k < DIM; ++k)                                               \
             nf *= inv;                                                              \
         return FN(r * inv) * nf;                                                    \
@@ -138,15 +143,15 @@ KERNEL_F_H(kernel_f_h_av, kernel_f_av)
 // particle, or per pair for b) instead of in every kernel_f_h call: the same
 // operations in the same order, so the same values.
 struct Support {
-    real h, inv, nf;
+    preal h, inv, nf;
 };
 
-__device__ __forceinline__ Support make_support(real h, real sigma)
+__device__ __forceinline__ Support make_support(preal h, preal sigma)
 {
     Support s;
     s.h = h;
-    s.inv = R(1.0) / h;
-    real nf = sigma * s.inv * s.inv;
+    s.inv = PR(1.0) / h;
+    preal nf = sigma * s.inv * s.inv;
     for (int k = 0; k < DIM; ++k)
         nf *= s.inv;
     s.nf = nf;
@@ -154,10 +159,10 @@ __device__ __forceinline__ Support make_support(real h, real sigma)
 }
 
 #define KERNEL_F_S(NAME, FN)                                                        \
-    __device__ __forceinline__ real NAME(real r, const Support& s)                  \
+    __device__ __forceinline__ preal NAME(preal r, const Support& s)                \
     {                                                                               \
         if (r >= s.h)                                                               \
-            return R(0.0);                                                          \
+            return PR(0.0);                                                         \
         return FN(r * s.inv) * s.nf;                                                \
     }
 KERNEL_F_S(kernel_f_s, kernel_f)
@@ -165,22 +170,24 @@ KERNEL_F_S(kernel_f_s_base, kernel_f_base)
 KERNEL_F_S(kernel_f_s_av, kernel_f_av)
 #endif
 
-__device__ __forceinline__ real viscosity_pi(real vr, real r2, real H, real eps, real alpha,
-                                             real beta, real cbar, real rhobar)
+__device__ __forceinline__ preal viscosity_pi(preal vr, preal r2, preal H, preal eps,
+                                              preal alpha, preal beta, preal cbar,
+                                              preal rhobar)
 {
     // Pi_ab = (-alpha cbar mu + beta mu^2) / rhobar for approaching pairs (v_ab.r_ab < 0),
     // mu_ab = H v_ab.r_ab / (r^2 + eps H^2); 0 for receding pairs.
-    if (vr >= R(0.0))
-        return R(0.0);
-    const real mu = H * vr / (r2 + eps * H * H);
+    if (vr >= PR(0.0))
+        return PR(0.0);
+    const preal mu = H * vr / (r2 + eps * H * H);
     return (-alpha * cbar * mu + beta * mu * mu) / rhobar;
 }
 
-__device__ __forceinline__ real conductivity_theta(real alpha_tc, real pa, real pb, real ea,
-                                                   real eb, real rhobar)
+__device__ __forceinline__ preal conductivity_theta(preal alpha_tc, real pa, real pb, real ea,
+                                                    real eb, preal rhobar)
 {
-    // Theta_ab = alpha_tc vsig (e_a - e_b) / rhobar, vsig = sqrt(|p_a - p_b| / rhobar)
-    return alpha_tc * psqrt(pabs(pa - pb) / rhobar) * (ea - eb) / rhobar;
+    // Theta_ab = alpha_tc vsig (e_a - e_b) / rhobar, vsig = sqrt(|p_a - p_b| / rhobar);
+    // the differences in real (double in mixed mode), the rest in preal
+    return alpha_tc * psqrt(pabs(PR(pa - pb)) / rhobar) * PR(ea - eb) / rhobar;
 }
 
 // ---- the neighbour walk ----------------------------------------------------------------
@@ -202,19 +209,21 @@ __device__ __forceinline__ real conductivity_theta(real alpha_tc, real pa, real 
 // Measured on an H100 (tools/NOTES.md): the lists gain nothing (rhs -10% to +9%,
 // density +40% slower), so divergence is not what limits these loops; default off.
 
-__device__ __forceinline__ real pair_r2(const Vec4& pa, const Vec4& pb, real& dx0, real& dx1,
-                                        real& dx2)
+__device__ __forceinline__ preal pair_r2(const Vec4& pa, const Vec4& pb, preal& dx0,
+                                         preal& dx1, preal& dx2)
 {
-    dx0 = pa.x - pb.x;
-    real r2 = dx0 * dx0;
-    dx1 = R(0.0);
-    dx2 = R(0.0);
+    // r_ab = r_a - r_b formed in real, then rounded to preal (mixed: the geometry in
+    // float relative to particle a); r^2 in preal
+    dx0 = PR(pa.x - pb.x);
+    preal r2 = dx0 * dx0;
+    dx1 = PR(0.0);
+    dx2 = PR(0.0);
     if (DIM > 1) {
-        dx1 = pa.y - pb.y;
+        dx1 = PR(pa.y - pb.y);
         r2 += dx1 * dx1;
     }
     if (DIM > 2) {
-        dx2 = pa.z - pb.z;
+        dx2 = PR(pa.z - pb.z);
         r2 += dx2 * dx2;
     }
     return r2;
@@ -224,45 +233,46 @@ __device__ __forceinline__ real pair_r2(const Vec4& pa, const Vec4& pb, real& dx
 // (SELF = false: not t itself, not at r = 0). Both walks (grid, list) call it.
 template <bool SELF, typename Body>
 __device__ __forceinline__ void visit(int j, i64 t, const Vec4& pa, const Vec4* __restrict__ P,
-                                      real H2, Body& body)
+                                      preal H2, Body& body)
 {
     if (!SELF && j == t)
         return;
     const Vec4 pb = P[j];
-    real dx0, dx1, dx2;
-    const real r2 = pair_r2(pa, pb, dx0, dx1, dx2);
-    if (SELF ? r2 < H2 : (r2 < H2 && r2 != R(0.0)))
+    preal dx0, dx1, dx2;
+    const preal r2 = pair_r2(pa, pb, dx0, dx1, dx2);
+    if (SELF ? r2 < H2 : (r2 < H2 && r2 != PR(0.0)))
         body(j, pb, dx0, dx1, dx2, r2);
 }
 
-__device__ __forceinline__ real pair_vr(const Vec4& va, const Vec4& vb, real dx0, real dx1,
-                                        real dx2)
+__device__ __forceinline__ preal pair_vr(const Vec4& va, const Vec4& vb, preal dx0,
+                                         preal dx1, preal dx2)
 {
-    // v_ab . r_ab, summed in the numba loops' order
-    real vr = dx0 * (va.x - vb.x);
+    // v_ab . r_ab, summed in the numba loops' order (v_ab formed in real)
+    preal vr = dx0 * PR(va.x - vb.x);
     if (DIM > 1)
-        vr += dx1 * (va.y - vb.y);
+        vr += dx1 * PR(va.y - vb.y);
     if (DIM > 2)
-        vr += dx2 * (va.z - vb.z);
+        vr += dx2 * PR(va.z - vb.z);
     return vr;
 }
 
-__device__ __forceinline__ real pair_curl(const Vec4& va, const Vec4& vb, real dx0, real dx1,
-                                          real dx2, real& k0, real& k1, real& k2)
+__device__ __forceinline__ preal pair_curl(const Vec4& va, const Vec4& vb, preal dx0,
+                                           preal dx1, preal dx2, preal& k0, preal& k1,
+                                           preal& k2)
 {
     // v_ab . r_ab (returned) and v_ab x r_ab (2D: z only; 1D: 0), psph.schemes.common.
     // pair_curl's operations in its order
-    const real dv0 = va.x - vb.x;
-    real vr = dx0 * dv0;
-    k0 = R(0.0);
-    k1 = R(0.0);
-    k2 = R(0.0);
+    const preal dv0 = PR(va.x - vb.x);
+    preal vr = dx0 * dv0;
+    k0 = PR(0.0);
+    k1 = PR(0.0);
+    k2 = PR(0.0);
     if (DIM > 1) {
-        const real dv1 = va.y - vb.y;
+        const preal dv1 = PR(va.y - vb.y);
         vr += dx1 * dv1;
         k2 = dv0 * dx1 - dv1 * dx0;
         if (DIM > 2) {
-            const real dv2 = va.z - vb.z;
+            const preal dv2 = PR(va.z - vb.z);
             vr += dx2 * dv2;
             k0 = dv1 * dx2 - dv2 * dx1;
             k1 = dv2 * dx0 - dv0 * dx2;
@@ -296,7 +306,7 @@ __device__ __forceinline__ bool walk_row(Walk& w, const int2* __restrict__ rr)
 template <bool SELF, typename Body>
 __device__ __forceinline__ void for_each_neighbour(bool active, i64 t, const Vec4& pa,
                                                    const Vec4* __restrict__ P,
-                                                   const int2* __restrict__ rr, real H2,
+                                                   const int2* __restrict__ rr, preal H2,
                                                    Body body)
 {
 #if NB_COMPACT
@@ -308,9 +318,9 @@ __device__ __forceinline__ void for_each_neighbour(bool active, i64 t, const Vec
     while (__any_sync(0xffffffffu, more)) {
         if (more) {
             const int j = w.j;
-            real dx0, dx1, dx2;
-            const real r2 = pair_r2(pa, P[j], dx0, dx1, dx2);
-            if (SELF ? r2 < H2 : (r2 < H2 && r2 != R(0.0) && j != t))
+            preal dx0, dx1, dx2;
+            const preal r2 = pair_r2(pa, P[j], dx0, dx1, dx2);
+            if (SELF ? r2 < H2 : (r2 < H2 && r2 != PR(0.0) && j != t))
                 list[cnt++ * BLOCK] = j;
             ++w.j;
             more = walk_row(w, rr);
@@ -320,8 +330,8 @@ __device__ __forceinline__ void for_each_neighbour(bool active, i64 t, const Vec
             for (int s = 0; s < cnt; ++s) {
                 const int j = list[s * BLOCK];
                 const Vec4 pb = P[j];
-                real dx0, dx1, dx2;
-                const real r2 = pair_r2(pa, pb, dx0, dx1, dx2);
+                preal dx0, dx1, dx2;
+                const preal r2 = pair_r2(pa, pb, dx0, dx1, dx2);
                 body(j, pb, dx0, dx1, dx2, r2);
             }
             cnt = 0;
@@ -352,7 +362,7 @@ template <bool SELF, typename Body>
 __device__ __forceinline__ void for_each_listed(bool active, i64 t, const Vec4& pa,
                                                 const Vec4* __restrict__ P,
                                                 const int* __restrict__ lists, int cnt,
-                                                i64 n, real H2, Body body)
+                                                i64 n, preal H2, Body body)
 {
     if (!active)
         return;
@@ -370,7 +380,7 @@ __device__ __forceinline__ void for_each_pair(bool active, i64 t, const Vec4& pa
                                               const int2* __restrict__ rr,
                                               const int* __restrict__ lists,
                                               const int* __restrict__ lcount, int K, i64 n,
-                                              real H2, Body body)
+                                              preal H2, Body body)
 {
     const int cnt = (active && K > 0) ? lcount[t] : -1;
     if (cnt >= 0 && cnt <= K)

@@ -21,8 +21,8 @@ extern "C" __global__ void density(i64 n, i64 n_owned, const i64* __restrict__ o
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
     const bool active = i < n_owned && kind[i] != FROZEN;
-    const real H2 = H * H;
-    const real inv_H = R(1.0) / H;
+    const preal H2 = PR(H * H);
+    const preal inv_H = PR(R(1.0) / H);
     const Vec4 a = active ? P[t] : Vec4{};
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     real s = R(0.0);
@@ -34,14 +34,14 @@ extern "C" __global__ void density(i64 n, i64 n_owned, const i64* __restrict__ o
     real c2 = R(0.0);
 #endif
     for_each_neighbour<true>(active, t, a, P, rr, H2,
-        [&](int j, const Vec4& b, real dx0, real dx1, real dx2, real r2) {
-            const real q = psqrt(r2) * inv_H;
-            s += b.w * kernel_w(q);
+        [&](int j, const Vec4& b, preal dx0, preal dx1, preal dx2, preal r2) {
+            const preal q = psqrt(r2) * inv_H;
+            s += PR(b.w) * kernel_w(q);
 #if AV_SWITCH
-            if (r2 != R(0.0)) {
-                real k0, k1, k2;
-                const real vr = pair_curl(va, V[j], dx0, dx1, dx2, k0, k1, k2);
-                const real fm = b.w * kernel_f_base(q);
+            if (r2 != PR(0.0)) {
+                preal k0, k1, k2;
+                const preal vr = pair_curl(va, V[j], dx0, dx1, dx2, k0, k1, k2);
+                const preal fm = PR(b.w) * kernel_f_base(q);
                 sd += fm * vr;
                 c0 += fm * k0;
                 c1 += fm * k1;
@@ -193,18 +193,20 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
             c2 = R(0.0);
 #endif
         }
-        const real h2 = h * h;
-        auto sums = [&](int j, const Vec4& b, real dx0, real dx1, real dx2, real r2) {
-            const real q = psqrt(r2) * inv_h;
-            const real wb = kernel_w_base(q);
-            const real gb = kernel_f_base(q);
-            sw += b.w * wb;
-            tq -= b.w * q * q * gb;
+        const preal h2 = PR(h * h);
+        const preal inv_hp = PR(inv_h);
+        auto sums = [&](int j, const Vec4& b, preal dx0, preal dx1, preal dx2, preal r2) {
+            const preal q = psqrt(r2) * inv_hp;
+            const preal mb = PR(b.w);
+            const preal wb = kernel_w_base(q);
+            const preal gb = kernel_f_base(q);
+            sw += mb * wb;
+            tq -= mb * q * q * gb;
 #if AV_SWITCH
-            if (r2 != R(0.0)) {
-                real k0, k1, k2;
-                const real vr = pair_curl(va, V[j], dx0, dx1, dx2, k0, k1, k2);
-                const real fm = b.w * gb;
+            if (r2 != PR(0.0)) {
+                preal k0, k1, k2;
+                const preal vr = pair_curl(va, V[j], dx0, dx1, dx2, k0, k1, k2);
+                const preal fm = mb * gb;
                 sd += fm * vr;
                 c0 += fm * k0;
                 c1 += fm * k1;
@@ -212,21 +214,21 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
             }
 #endif
 #if HIGH_ORDER
-            const real wh = kernel_w(q);
-            const real gh = kernel_f(q);
-            swh += b.w * wh;
-            th += b.w * (R(DIM) * wh + q * q * gh);
+            const preal wh = kernel_w(q);
+            const preal gh = kernel_f(q);
+            swh += mb * wh;
+            th += mb * (PR(DIM) * wh + q * q * gh);
 #endif
         };
         if (K > 0 && it == 0) {
             // the first pass: every candidate within the search radius; the list gets
             // those with r < max(top_a, top_b), the sums those with r < h
             cnt = go ? 0 : -1;
-            for_each_neighbour<true>(go, t, a, P, rr, h_search * h_search,
-                [&](int j, const Vec4& b, real dx0, real dx1, real dx2, real r2) {
+            for_each_neighbour<true>(go, t, a, P, rr, PR(h_search * h_search),
+                [&](int j, const Vec4& b, preal dx0, preal dx1, preal dx2, preal r2) {
                     const real tb = grow > R(0.0) ? pmin(grow * Hs[j], h_search) : h_search;
                     const real tm = top > tb ? top : tb;
-                    if (r2 < tm * tm) {
+                    if (r2 < PR(tm * tm)) {
                         if (cnt < K)
                             lists[(i64)cnt * n + t] = j;
                         ++cnt;

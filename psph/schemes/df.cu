@@ -49,10 +49,12 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     const Vec4 pa = owned ? P[t] : Vec4{};
     const Vec4 va = owned ? V[t] : Vec4{};
     const Vec4 ta = owned ? T[t] : Vec4{};   // rho, p, c, p / rho^2
-    const real H2 = H * H;
+    const preal H2 = PR(H * H);
 #if ADAPTIVE
     const real Ha = owned ? HZ[t].x : R(1.0);
-    const Support sa = make_support(Ha, sigma);
+    const preal Ha_p = PR(Ha);
+    const preal sigma_p = PR(sigma);
+    const Support sa = make_support(Ha_p, sigma_p);
     const real inv_Ha = R(1.0) / Ha;
     real normw_a = sigma;
     for (int k = 0; k < DIM; ++k)
@@ -62,9 +64,13 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
 #else
     const real inv_Ha = R(1.0) / H;
     const real normw_a = normw;
-    const real soft_a = eps_df * H2;
+    const real soft_a = eps_df * (H * H);
     real Sa = ta.x - pa.w * w0;
 #endif
+    // the pair arithmetic's copies (the same values unless mixed)
+    const preal inv_Ha_p = PR(inv_Ha), normw_a_p = PR(normw_a), soft_a_p = PR(soft_a);
+    const preal normf_p = PR(normf), alpha_p = PR(alpha), beta_p = PR(beta), eps_p = PR(eps);
+    const preal alpha_tc_p = PR(alpha_tc), rho_a = PR(ta.x), c_a = PR(ta.z);
     int nnb = 0;         // neighbours in the DF sums (0: isolated)
     real p_lo = ta.y, p_hi = ta.y;  // pressure range of the neighbourhood
     const real pa_rho2 = ta.w;
@@ -79,63 +85,65 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     real heat = R(0.0);
     real vmax = ta.z;
 #if AV_SWITCH
-    const real sw_a = active ? AS[t] : R(0.0);   // switch factor s_a
+    const preal sw_a = active ? PR(AS[t]) : PR(0.0);   // switch factor s_a
 #endif
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
-        [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
+        [&](int j, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
 #if ADAPTIVE
-            const real Hb = HZ[j].x;
-            const real hm = Ha > Hb ? Ha : Hb;
+            const preal Hb = PR(HZ[j].x);
+            const preal hm = Ha_p > Hb ? Ha_p : Hb;
             if (r2 >= hm * hm)
                 return;
 #else
-            const real Ha = H, Hb = H;
+            const preal Ha_p = PR(H), Hb = PR(H);
 #endif
             const Vec4 vb = V[j];
             const Vec4 tb = T[j];
-            const real vr = pair_vr(va, vb, dx0, dx1, dx2);
-            const real r = psqrt(r2);
-            const real q = r * inv_Ha;
-            if (q < R(1.0)) {  // gather: the DF sums over r < H_a
+            const preal mb = PR(pb.w);
+            const preal rho_b = PR(tb.x), c_b = PR(tb.z);
+            const preal vr = pair_vr(va, vb, dx0, dx1, dx2);
+            const preal r = psqrt(r2);
+            const preal q = r * inv_Ha_p;
+            if (q < PR(1.0)) {  // gather: the DF sums over r < H_a
                 ++nnb;
-                const real wr = kernel_w(q) * normw_a / (tb.x * (r2 + soft_a));
-                const real gp = pb.w * (ta.y - tb.y) * wr;
+                const preal wr = kernel_w(q) * normw_a_p / (rho_b * (r2 + soft_a_p));
+                const preal gp = mb * PR(ta.y - tb.y) * wr;
                 g0 += gp * dx0;
                 g1 += gp * dx1;
                 g2 += gp * dx2;
-                div += pb.w * vr * wr;
-                msum += pb.w * wr * r2;
+                div += mb * vr * wr;
+                msum += mb * wr * r2;
             }
             p_lo = tb.y < p_lo ? tb.y : p_lo;
             p_hi = tb.y > p_hi ? tb.y : p_hi;
 #if USE_AV || USE_AC
 #if ADAPTIVE
-            const Support sb = make_support(Hb, sigma);
-            const real f = R(0.5) * (kernel_f_s_av(r, sa) + kernel_f_s_av(r, sb));
+            const Support sb = make_support(Hb, sigma_p);
+            const preal f = PR(0.5) * (kernel_f_s_av(r, sa) + kernel_f_s_av(r, sb));
 #else
-            const real f = kernel_f_av(q) * normf;
+            const preal f = kernel_f_av(q) * normf_p;
 #endif
-            const real rhobar = R(0.5) * (ta.x + tb.x);
-            real h = R(0.0);
+            const preal rhobar = PR(0.5) * (rho_a + rho_b);
+            preal h = PR(0.0);
 #if USE_AV
-            real pi_ab = viscosity_pi(vr, r2, R(0.5) * (Ha + Hb), eps, alpha, beta,
-                                      R(0.5) * (ta.z + tb.z), rhobar);
+            preal pi_ab = viscosity_pi(vr, r2, PR(0.5) * (Ha_p + Hb), eps_p, alpha_p, beta_p,
+                                       PR(0.5) * (c_a + c_b), rhobar);
 #if AV_SWITCH
-            pi_ab *= R(0.5) * (sw_a + AS[j]);
+            pi_ab *= PR(0.5) * (sw_a + PR(AS[j]));
 #endif
-            const real coef = pb.w * pi_ab * f;
+            const preal coef = mb * pi_ab * f;
             a0 -= coef * dx0;
             a1 -= coef * dx1;
             a2 -= coef * dx2;
-            h += R(0.5) * pi_ab * vr * f;
+            h += PR(0.5) * pi_ab * vr * f;
 #endif
 #if USE_AC
-            h += conductivity_theta(alpha_tc, ta.y, tb.y, va.w, vb.w, rhobar) * f * r;
+            h += conductivity_theta(alpha_tc_p, ta.y, tb.y, va.w, vb.w, rhobar) * f * r;
 #endif
-            heat += pb.w * h;
+            heat += mb * h;
 #endif
-            const real w = ta.z + tb.z - R(3.0) * pmin(R(0.0), vr / r);
+            const preal w = c_a + c_b - PR(3.0) * pmin(PR(0.0), vr / r);
             if (w > vmax)
                 vmax = w;
         });
@@ -148,26 +156,27 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     real k2 = R(0.0);
     real kwork = R(0.0); // sum m_b v_ab . grad W
     for_each_pair<false>(active && fall, t, pa, P, rr, lists, lcount, K, n, H2,
-        [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
+        [&](int j, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
 #if ADAPTIVE
-            const real Hb = HZ[j].x;
-            const real hm = Ha > Hb ? Ha : Hb;
+            const preal Hb = PR(HZ[j].x);
+            const preal hm = Ha_p > Hb ? Ha_p : Hb;
             if (r2 >= hm * hm)
                 return;
-            const real r = psqrt(r2);
-            const Support sb = make_support(Hb, sigma);
-            const real fk = R(0.5) * (kernel_f_s(r, sa) + kernel_f_s(r, sb));
+            const preal r = psqrt(r2);
+            const Support sb = make_support(Hb, sigma_p);
+            const preal fk = PR(0.5) * (kernel_f_s(r, sa) + kernel_f_s(r, sb));
 #else
-            const real fk = kernel_f(psqrt(r2) * inv_Ha) * normf;
+            const preal fk = kernel_f(psqrt(r2) * inv_Ha_p) * normf_p;
 #endif
             const Vec4 vb = V[j];
             const Vec4 tb = T[j];
-            const real vr = pair_vr(va, vb, dx0, dx1, dx2);
-            const real ck = pb.w * (pa_rho2 + tb.w) * fk;
+            const preal mb = PR(pb.w);
+            const preal vr = pair_vr(va, vb, dx0, dx1, dx2);
+            const preal ck = mb * (PR(pa_rho2) + PR(tb.w)) * fk;
             k0 += ck * dx0;
             k1 += ck * dx1;
             k2 += ck * dx2;
-            kwork += pb.w * vr * fk;
+            kwork += mb * vr * fk;
         });
     if (!owned)
         return;

@@ -38,12 +38,15 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     const i64 i = t < n ? order[t] : n_owned;
     const bool owned = i < n_owned;
     const bool active = owned && kind[i] != FROZEN;
-    const real H2 = H * H;
-    const real inv_H = R(1.0) / H;
+    const preal H2 = PR(H * H);
+    const preal inv_H = PR(R(1.0) / H);
     const Vec4 pa = active ? P[t] : Vec4{};
     const Vec4 va = active ? V[t] : Vec4{};
     const Vec4 ta = active ? T[t] : Vec4{};   // rho, p, c, p / rho^2
-    const real pa_rho2 = ta.w;
+    const preal pa_rho2 = PR(ta.w);
+    // the pair arithmetic's copies of the run's constants (the same values unless mixed)
+    const preal normf_p = PR(normf), alpha_p = PR(alpha), beta_p = PR(beta), eps_p = PR(eps);
+    const preal alpha_tc_p = PR(alpha_tc), rho_a = PR(ta.x), c_a = PR(ta.z);
     real acc0 = R(0.0);
     real acc1 = R(0.0);
     real acc2 = R(0.0);
@@ -51,84 +54,88 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     real heat = R(0.0);     // AV and AC heating
     real vmax = ta.z;
 #if AV_SWITCH
-    const real sw_a = active ? AS[t] : R(0.0);   // switch factor s_a
+    const preal sw_a = active ? PR(AS[t]) : PR(0.0);   // switch factor s_a
 #endif
 #if ADAPTIVE
     const Vec2 hza = active ? HZ[t] : Vec2{R(1.0), R(0.0)};
-    const real Ha = hza.x;
-    const real za = hza.y;
-    const Support sa = make_support(Ha, sigma);
+    const preal Ha = PR(hza.x);
+    const preal za = PR(hza.y);
+    const preal sigma_p = PR(sigma);
+    const Support sa = make_support(Ha, sigma_p);
 #endif
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
-        [&](int j, const Vec4& pb, real dx0, real dx1, real dx2, real r2) {
+        [&](int j, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
 #if ADAPTIVE
             const Vec2 hzb = HZ[j];
-            const real Hb = hzb.x;
-            const real hm = Ha > Hb ? Ha : Hb;
+            const preal Hb = PR(hzb.x);
+            const preal hm = Ha > Hb ? Ha : Hb;
             if (r2 >= hm * hm)
                 return;
 #endif
             const Vec4 vb = V[j];
             const Vec4 tb = T[j];
-            const real vr = pair_vr(va, vb, dx0, dx1, dx2);
-            const real r = psqrt(r2);
+            const preal mb = PR(pb.w);
+            const preal rho_b = PR(tb.x), c_b = PR(tb.z), pb_rho2 = PR(tb.w);
+            const preal vr = pair_vr(va, vb, dx0, dx1, dx2);
+            const preal r = psqrt(r2);
 #if ADAPTIVE
-            const real rhobar = R(0.5) * (ta.x + tb.x);
-            const Support sb = make_support(Hb, sigma);
-            const real fha = kernel_f_s(r, sa);
-            const real fhb = kernel_f_s(r, sb);
+            const preal rhobar = PR(0.5) * (rho_a + rho_b);
+            const Support sb = make_support(Hb, sigma_p);
+            const preal fha = kernel_f_s(r, sa);
+            const preal fhb = kernel_f_s(r, sb);
 #if HIGH_ORDER
-            const real fba = kernel_f_s_base(r, sa);
-            const real fbb = kernel_f_s_base(r, sb);
+            const preal fba = kernel_f_s_base(r, sa);
+            const preal fbb = kernel_f_s_base(r, sb);
 #else
-            const real fba = fha;
-            const real fbb = fhb;
+            const preal fba = fha;
+            const preal fbb = fhb;
 #endif
-            const real f = fha + za * fba;          // G_a(ab) / r_ab
-            const real fb_ = fhb + hzb.y * fbb;     // G_b(ab) / r_ab
+            const preal f = fha + za * fba;          // G_a(ab) / r_ab
+            const preal fb_ = fhb + PR(hzb.y) * fbb; // G_b(ab) / r_ab
 #if OWN_AV
-            const real fa = R(0.5) * (fba + fbb);
+            const preal fa = PR(0.5) * (fba + fbb);
 #else
-            const real fa = R(0.5) * (fha + fhb);
+            const preal fa = PR(0.5) * (fha + fhb);
 #endif
-            real pi_ab = R(0.0);
+            preal pi_ab = PR(0.0);
 #if USE_AV
-            pi_ab = viscosity_pi(vr, r2, R(0.5) * (Ha + Hb), eps, alpha, beta,
-                                 R(0.5) * (ta.z + tb.z), rhobar);
+            pi_ab = viscosity_pi(vr, r2, PR(0.5) * (Ha + Hb), eps_p, alpha_p, beta_p,
+                                 PR(0.5) * (c_a + c_b), rhobar);
 #if AV_SWITCH
-            pi_ab *= R(0.5) * (sw_a + AS[j]);
+            pi_ab *= PR(0.5) * (sw_a + PR(AS[j]));
 #endif
 #endif
-            const real coef = pb.w * (pa_rho2 * f + tb.w * fb_ + pi_ab * fa);
+            const preal coef = mb * (pa_rho2 * f + pb_rho2 * fb_ + pi_ab * fa);
 #else
-            const real f = kernel_f(r * inv_H) * normf;
-            const real rhobar = R(0.5) * (ta.x + tb.x);
-            real pi_ab = R(0.0);
+            const preal f = kernel_f(r * inv_H) * normf_p;
+            const preal rhobar = PR(0.5) * (rho_a + rho_b);
+            preal pi_ab = PR(0.0);
 #if USE_AV
-            pi_ab = viscosity_pi(vr, r2, H, eps, alpha, beta, R(0.5) * (ta.z + tb.z), rhobar);
+            pi_ab = viscosity_pi(vr, r2, PR(H), eps_p, alpha_p, beta_p, PR(0.5) * (c_a + c_b),
+                                 rhobar);
 #if AV_SWITCH
-            pi_ab *= R(0.5) * (sw_a + AS[j]);
+            pi_ab *= PR(0.5) * (sw_a + PR(AS[j]));
 #endif
 #endif
 #if OWN_AV
-            const real fa = kernel_f_av(r * inv_H) * normf;
+            const preal fa = kernel_f_av(r * inv_H) * normf_p;
 #else
-            const real fa = f;
+            const preal fa = f;
 #endif
-            const real coef = pb.w * ((pa_rho2 + tb.w) * f + pi_ab * fa);
+            const preal coef = mb * ((pa_rho2 + pb_rho2) * f + pi_ab * fa);
 #endif
             acc0 -= coef * dx0;
             acc1 -= coef * dx1;
             acc2 -= coef * dx2;
-            work_p += pb.w * vr * f;
+            work_p += mb * vr * f;
             // v_ab . grad W = f vr ;  (r_ab / r) . grad W = f r
-            real h = R(0.5) * pi_ab * vr * fa;
+            preal h = PR(0.5) * pi_ab * vr * fa;
 #if USE_AC
-            h += conductivity_theta(alpha_tc, ta.y, tb.y, va.w, vb.w, rhobar) * fa * r;
+            h += conductivity_theta(alpha_tc_p, ta.y, tb.y, va.w, vb.w, rhobar) * fa * r;
 #endif
-            heat += pb.w * h;
-            const real w = ta.z + tb.z - R(3.0) * pmin(R(0.0), vr / r);
+            heat += mb * h;
+            const preal w = c_a + c_b - PR(3.0) * pmin(PR(0.0), vr / r);
             if (w > vmax)
                 vmax = w;
         });
