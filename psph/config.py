@@ -18,6 +18,12 @@ from typing import Any, Callable
 from .kernels import KERNELS
 
 
+#: the smallest h_tol the GPU's float32 pair arithmetic lets the H_a closure reach: the
+#: Newton step is the rounding of the sums (float32 terms: about 3e-9 of H with float64
+#: sums in mixed, 3e-8 in float32) far below these
+MIN_H_TOL = {"float32": 1e-6, "mixed": 1e-7}
+
+
 class ConfigError(ValueError):
     """A bad input value; its message is one line naming the value and what is allowed."""
 
@@ -348,5 +354,10 @@ def resolve(scene_cls, toml_values=None, set_values=None) -> Config:
                           f"0 <= alpha_min <= alpha (alpha = {cfg.alpha!r})")
     if cfg.h_mode == "adaptive":
         check_n_ngb(cfg.n_ngb, cfg.kernel, scene_cls.dim)
+        floor = MIN_H_TOL.get(cfg.get("gpu_dtype", "float64"))
+        if floor and cfg.h_tol < floor:
+            raise ConfigError(f"h_tol={cfg.h_tol!r} is below what gpu_dtype={cfg.gpu_dtype} "
+                              f"resolves (its float32 pair sums); allowed: h_tol >= {floor:g}, "
+                              "or gpu_dtype=float64")
     scene_cls.validate(cfg)
     return cfg

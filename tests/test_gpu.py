@@ -350,8 +350,10 @@ def test_mixed_within_1e6(dim, scheme):
         REPORT[f"mixed {dim}D {scheme} {kernel}"] = err
         bad = _checked(err, dict.fromkeys(err, MIXED_TOL))
         assert not bad, (kernel, bad)
+        # h_tol: the mixed closure's floor (psph.config.MIN_H_TOL; 1e-10 is below the
+        # rounding of its sums, so its Newton steps would not get there)
         err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i,
-                                 cfg_over=off, dtype="mixed")
+                                 cfg_over={**off, "h_tol": 1e-7}, dtype="mixed")
         REPORT[f"mixed adaptive {dim}D {scheme} {kernel}"] = err
         bad = _checked(err, dict.fromkeys(err, MIXED_TOL))
         assert not bad, ("adaptive", kernel, bad)
@@ -432,9 +434,9 @@ def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, cfg_o
     options in place of the numba one."""
     ps0, dom, H = random_set(dim, seed, h_scale=1.6)
     cfg = make_cfg(kernel=kernel, scheme=scheme, H=H, av=True, ac=True, alpha=1.0,
-                   alpha_tc=0.5, h_mode="adaptive", n_ngb=ADAPTIVE_NGB[dim], h_tol=1e-10,
+                   alpha_tc=0.5, h_mode="adaptive", n_ngb=ADAPTIVE_NGB[dim],
                    h_iter_max=50, h_grow=1.25, cpu_trim=False,  # numba in the GPU's order
-                   **(cfg_over or {}))
+                   **{"h_tol": 1e-10, **(cfg_over or {})})
     ps0.H[:] = 0.5 * H
     k = get_kernel(kernel, dim)
     cpu = CPUBackend(k, cfg) if cpu_opts is None else gpu.GPUBackend(k, cfg, **cpu_opts)

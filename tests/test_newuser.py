@@ -195,6 +195,9 @@ def test_snapshots_carry_checksums_and_a_zeroed_block_is_refused(tmp_path, capsy
     (["sod", "-c", "."], ["is a directory"]),
     (["sod", "--no-such-flag"], ["unrecognized arguments: --no-such-flag"]),
     (["no_such_file.py"], ["scene file 'no_such_file.py' does not exist"]),
+    (["sod", "--set", "gpu_dtype=mixed", "--set", "h_tol=1e-9"],
+     ["h_tol=1e-09", "gpu_dtype=mixed", "h_tol >= 1e-07"]),
+    (["sod", "--set", "gpu_dtype=half"], ["gpu_dtype='half'", "float64, float32, mixed"]),
 ])
 def test_guard_rails_one_line_exit_2(args, needles, tmp_path):
     """In a child process with a timeout and a 6 GB address-space limit: without the
