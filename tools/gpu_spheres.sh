@@ -17,7 +17,8 @@ for r in $RUNS; do
     IFS=: read -r s k n <<< "$r"
     d=$W/sph_${n}_${s}_$k
     dirs+=("$d")
-    /usr/bin/time -f "$r: %e s wall" timeout ${T_RUN:-120} $PY -m psph.run sphere --backend gpu \
+    TIMEFORMAT="$r: %R s wall"
+    time timeout ${T_RUN:-120} $PY -m psph.run sphere --backend gpu \
         --set n_particles=$n --set scheme=$s --set kernel=$k --set progress=false \
         --set snap_dt=0.5 ${EXTRA:-} -o "$d" --overwrite > "$OUT/sph_${n}_${s}_$k.log" 2>&1
     tail -2 "$OUT/sph_${n}_${s}_$k.log"
