@@ -563,14 +563,15 @@ class GPUBackend:
         P = cp.empty((g.n, 4), self.real)
         V = cp.empty((g.n, 4), self.real)
         T = cp.empty((g.n, 4), self.real)
-        HZ = cp.empty((g.n if self.adaptive else 1, 2), self.real)
+        HZ = cp.empty((g.n if self.adaptive else 1, 4), self.real)  # H, zeta, 1/H, nf
         AS = cp.empty(g.n if self.av_switch else 1, self.real)
         f64 = cp.float64
         self._launch("rhs", "gather_rhs", g.n, np.int64(g.n), g.order,
                      self._dev(ps.x, f64), self._dev(ps.v, f64), self._dev(ps.m, f64),
                      self._dev(ps.e, f64), self._dev(ps.rho, f64), self._dev(ps.p, f64),
                      self._dev(ps.c, f64), self._dev(ps.H, f64), self._dev(ps.zeta, f64),
-                     self._dev(ps.av_s, f64), *self._xmin3(), P, V, T, HZ, AS)
+                     self._dev(ps.av_s, f64), *self._xmin3(), self._r(self.sigma), P, V, T,
+                     HZ, AS)
         return P, V, T, HZ, AS
 
     def rhs(self, ps) -> dict:

@@ -52,10 +52,6 @@ struct __align__(4 * sizeof(real)) Vec4 {
     real x, y, z, w;
 };
 
-// adaptive: HZ = (H, zeta) of a sorted particle
-struct __align__(2 * sizeof(real)) Vec2 {
-    real x, y;
-};
 
 __device__ __forceinline__ double psqrt(double a) { return sqrt(a); }
 __device__ __forceinline__ float psqrt(float a) { return sqrtf(a); }
@@ -123,38 +119,19 @@ __device__ __forceinline__ preal kernel_f_av(preal q)
 #if defined(KERNEL_NGA) && defined(KERNEL_NQB)
 // dW/dr / r of support h at distance r (0 for r >= h): sigma (1 - q)^(n-1) G(q) / h^(d+2)
 // with the kernel's own G, the base kernel's or the AV kernel's (psph.schemes.common.
-// kernel_f_h, same order of operations)
-#define KERNEL_F_H(NAME, FN)                                                        \
-    __device__ __forceinline__ preal NAME(preal r, preal h, preal sigma)            \
-    {                                                                               \
-        if (r >= h)                                                                 \
-            return PR(0.0);                                                         \
-        const preal inv = PR(1.0) / h;                                              \
-        preal nf = sigma * inv * inv;                                               \
-        for (int k = 0; k < DIM; ++k)                                               \
-            nf *= inv;                                                              \
-        return FN(r * inv) * nf;                                                    \
-    }
-KERNEL_F_H(kernel_f_h, kernel_f)
-KERNEL_F_H(kernel_f_h_base, kernel_f_base)
-KERNEL_F_H(kernel_f_h_av, kernel_f_av)
-
-// One support radius h with its reciprocal and sigma / h^(d+2), formed once (per
-// particle, or per pair for b) instead of in every kernel_f_h call: the same
-// operations in the same order, so the same values.
+// kernel_f_h, same order of operations), from a Support: h with its reciprocal and
+// sigma / h^(d+2), formed once per sorted particle (gather_rhs: HZ = (H, zeta, 1 / H,
+// sigma / H^(d+2)), kernel_f_h's operations in its order, so the same values).
 struct Support {
     preal h, inv, nf;
 };
 
-__device__ __forceinline__ Support make_support(preal h, preal sigma)
+__device__ __forceinline__ Support support_of(const Vec4& hz)
 {
     Support s;
-    s.h = h;
-    s.inv = PR(1.0) / h;
-    preal nf = sigma * s.inv * s.inv;
-    for (int k = 0; k < DIM; ++k)
-        nf *= s.inv;
-    s.nf = nf;
+    s.h = PR(hz.x);
+    s.inv = PR(hz.z);
+    s.nf = PR(hz.w);
     return s;
 }
 
@@ -444,9 +421,10 @@ extern "C" __global__ void gather_rhs(i64 n, const i64* __restrict__ order,
                                       const double* __restrict__ Hp,
                                       const double* __restrict__ zeta,
                                       const double* __restrict__ av_s, double xmin0,
-                                      double xmin1, double xmin2, Vec4* __restrict__ P,
-                                      Vec4* __restrict__ V, Vec4* __restrict__ T,
-                                      Vec2* __restrict__ HZ, real* __restrict__ AS)
+                                      double xmin1, double xmin2, real sigma,
+                                      Vec4* __restrict__ P, Vec4* __restrict__ V,
+                                      Vec4* __restrict__ T, Vec4* __restrict__ HZ,
+                                      real* __restrict__ AS)
 {
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     if (t >= n)
@@ -469,7 +447,13 @@ extern "C" __global__ void gather_rhs(i64 n, const i64* __restrict__ order,
     V[t] = b;
     T[t] = s;
 #if ADAPTIVE
-    HZ[t] = Vec2{(real)Hp[o], (real)zeta[o]};
+    // HZ = (H, zeta, 1 / H, sigma / H^(d+2)): kernel_f_h's operations in real (Support)
+    const real h = (real)Hp[o];
+    const real inv = R(1.0) / h;
+    real nf = sigma * inv * inv;
+    for (int k = 0; k < DIM; ++k)
+        nf *= inv;
+    HZ[t] = Vec4{h, (real)zeta[o], inv, nf};
 #endif
 #if AV_SWITCH
     AS[t] = (real)av_s[o];

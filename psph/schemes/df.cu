@@ -29,7 +29,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const int2* __restrict__ ranges, real H, real normw,
                                   real normf, real w0, real alpha, real beta, real eps,
                                   real alpha_tc, real eps_df, real s_floor,
-                                  const Vec2* __restrict__ HZ, real sigma, real kd_jump,
+                                  const Vec4* __restrict__ HZ, real sigma, real kd_jump,
                                   real kd_s, const int* __restrict__ lists,
                                   const int* __restrict__ lcount, int K,
                                   const real* __restrict__ AS,
@@ -51,10 +51,10 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     const Vec4 ta = owned ? T[t] : Vec4{};   // rho, p, c, p / rho^2
     const preal H2 = PR(H * H);
 #if ADAPTIVE
-    const real Ha = owned ? HZ[t].x : R(1.0);
+    const Vec4 hza = owned ? HZ[t] : Vec4{R(1.0), R(0.0), R(1.0), R(0.0)};
+    const real Ha = hza.x;
     const preal Ha_p = PR(Ha);
-    const preal sigma_p = PR(sigma);
-    const Support sa = make_support(Ha_p, sigma_p);
+    const Support sa = support_of(hza);   // HZ = (H, zeta, 1 / H, sigma / H^(d+2))
     const real inv_Ha = R(1.0) / Ha;
     real normw_a = sigma;
     for (int k = 0; k < DIM; ++k)
@@ -91,7 +91,8 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
         [&](int j, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
 #if ADAPTIVE
-            const preal Hb = PR(HZ[j].x);
+            const Vec4 hzb = HZ[j];
+            const preal Hb = PR(hzb.x);
             const preal hm = Ha_p > Hb ? Ha_p : Hb;
             if (r2 >= hm * hm)
                 return;
@@ -119,7 +120,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
             p_hi = tb.y > p_hi ? tb.y : p_hi;
 #if USE_AV || USE_AC
 #if ADAPTIVE
-            const Support sb = make_support(Hb, sigma_p);
+            const Support sb = support_of(hzb);
             const preal f = PR(0.5) * (kernel_f_s_av(r, sa) + kernel_f_s_av(r, sb));
 #else
             const preal f = kernel_f_av(q) * normf_p;
@@ -158,12 +159,12 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     for_each_pair<false>(active && fall, t, pa, P, rr, lists, lcount, K, n, H2,
         [&](int j, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
 #if ADAPTIVE
-            const preal Hb = PR(HZ[j].x);
-            const preal hm = Ha_p > Hb ? Ha_p : Hb;
+            const Vec4 hzb = HZ[j];
+            const preal hm = Ha_p > PR(hzb.x) ? Ha_p : PR(hzb.x);
             if (r2 >= hm * hm)
                 return;
             const preal r = psqrt(r2);
-            const Support sb = make_support(Hb, sigma_p);
+            const Support sb = support_of(hzb);
             const preal fk = PR(0.5) * (kernel_f_s(r, sa) + kernel_f_s(r, sb));
 #else
             const preal fk = kernel_f(psqrt(r2) * inv_Ha_p) * normf_p;

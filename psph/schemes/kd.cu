@@ -6,7 +6,8 @@
 //               + sum_b m_b (Pi_ab v_ab / 2 + Theta_ab r_ab / r) . grad_a W_ab
 //
 // with grad_a W_ab = f(r) r_ab, f = dW/dr / r, r_ab = r_a - r_b, v_ab = v_a - v_b.
-// ADAPTIVE (h_mode = adaptive, psph/schemes/kd.py): per-particle H_a, HZ = (H, zeta),
+// ADAPTIVE (h_mode = adaptive, psph/schemes/kd.py): per-particle H_a, HZ = (H, zeta,
+// 1 / H, sigma / H^(d+2)) (common.cuh, support_of),
 // pairs r < max(H_a, H_b) (the walk's radius H is the search radius), the force with
 // the grad-h gradients G_a(ab) = grad W_ab(H_a) + zeta_a grad W~_ab(H_a), AV and AC with
 // the mean gradient and Hbar = (H_a + H_b) / 2.
@@ -21,7 +22,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const Vec4* __restrict__ T, const int* __restrict__ scell,
                                   const int2* __restrict__ ranges, real H, real normf,
                                   real alpha, real beta, real eps, real alpha_tc,
-                                  const Vec2* __restrict__ HZ, real sigma,
+                                  const Vec4* __restrict__ HZ, real sigma,
                                   const int* __restrict__ lists,
                                   const int* __restrict__ lcount, int K,
                                   const real* __restrict__ AS,
@@ -57,17 +58,16 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     const preal sw_a = active ? PR(AS[t]) : PR(0.0);   // switch factor s_a
 #endif
 #if ADAPTIVE
-    const Vec2 hza = active ? HZ[t] : Vec2{R(1.0), R(0.0)};
+    const Vec4 hza = active ? HZ[t] : Vec4{R(1.0), R(0.0), R(1.0), R(0.0)};
     const preal Ha = PR(hza.x);
     const preal za = PR(hza.y);
-    const preal sigma_p = PR(sigma);
-    const Support sa = make_support(Ha, sigma_p);
+    const Support sa = support_of(hza);
 #endif
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
         [&](int j, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
 #if ADAPTIVE
-            const Vec2 hzb = HZ[j];
+            const Vec4 hzb = HZ[j];
             const preal Hb = PR(hzb.x);
             const preal hm = Ha > Hb ? Ha : Hb;
             if (r2 >= hm * hm)
@@ -81,7 +81,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
             const preal r = psqrt(r2);
 #if ADAPTIVE
             const preal rhobar = PR(0.5) * (rho_a + rho_b);
-            const Support sb = make_support(Hb, sigma_p);
+            const Support sb = support_of(hzb);
             const preal fha = kernel_f_s(r, sa);
             const preal fhb = kernel_f_s(r, sb);
 #if HIGH_ORDER
