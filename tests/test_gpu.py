@@ -326,15 +326,57 @@ def test_float32_within_tolerance(dim, scheme):
         assert not bad, (kernel, bad)
 
 
+def _loop_f64_arith(ptx, entry):
+    """f64 multiplies, fmas, divisions, reciprocals and square roots inside the loops
+    (backward branches) of one kernel's PTX: what the pair bodies must not have in
+    mixed mode (differences and accumulations are add / sub)."""
+    import re
+    part = re.split(r"(?=\.visible \.entry )", ptx)
+    body = next(b for b in part[1:] if re.match(rf"\.visible \.entry {entry}\b", b))
+    lines = [ln.strip() for ln in body.splitlines()]
+    labels = {ln[:-1]: i for i, ln in enumerate(lines) if re.match(r"^\$L__\w+:$", ln)}
+    inloop = [False] * len(lines)
+    for i, ln in enumerate(lines):
+        m = re.search(r"bra(?:\.uni)?\s+(\$L__\w+);", ln)
+        if m and labels.get(m.group(1), len(lines)) < i:
+            for k in range(labels[m.group(1)], i + 1):
+                inloop[k] = True
+    return [ln for ln, inside in zip(lines, inloop) if inside
+            and re.match(r"^(?:@!?%\w+\s+)?(mul|fma|div|rcp|sqrt)[\w.]*\.f64\s", ln)]
+
+
 def test_mixed_sources_keep_sums_and_records_float64():
-    """dtype = mixed: sorted records and sums double, the pair arithmetic float; the
-    other dtypes have one type for both."""
+    """dtype = mixed: sorted records and sums double, the pair arithmetic float (the
+    other dtypes have one type for both); in the PTX of the mixed pair loops (rhs KD
+    and DF, fixed and adaptive H, the fixed-H density) no f64 multiply, fma, division
+    or square root is left, where the float64 loops are full of them (the control)."""
+    _need_nvrtc()
+    from cupy.cuda import nvrtc
     for dt, (real, preal) in {"float64": ("double", "double"), "float32": ("float", "float"),
                               "mixed": ("double", "float")}.items():
         src = gpu.build_sources(3, "C4O4", "DF", True, True, dt)["rhs"]
         assert f"typedef {real} real;" in src and f"typedef {preal} preal;" in src
     with pytest.raises(ValueError, match="allowed: float64, float32, mixed"):
         gpu.build_sources(3, "C4O4", "DF", True, True, "half")
+
+    def ptx(src):
+        prog = nvrtc.createProgram(src, "m.cu", (), ())
+        nvrtc.compileProgram(prog, gpu.nvrtc_options() + ("--gpu-architecture=compute_90",))
+        out = nvrtc.getPTX(prog)
+        return out.decode() if isinstance(out, bytes) else out
+    for scheme, entry in (("KD", "rhs_kd"), ("DF", "rhs_df")):
+        for adaptive in (False, True):
+            for dt in ("mixed", "float64"):
+                srcs = gpu.build_sources(3, "C6O4", scheme, True, True, dt, adaptive=adaptive,
+                                         av_kernel="base")
+                left = _loop_f64_arith(ptx(srcs["rhs"]), entry)
+                if dt == "mixed":
+                    assert not left, (scheme, adaptive, left[:5])
+                else:
+                    assert len(left) > 20, (scheme, adaptive, len(left))
+                if not adaptive:
+                    dens = _loop_f64_arith(ptx(srcs["density"]), "density")
+                    assert (not dens) if dt == "mixed" else len(dens) > 3, (dt, dens[:5])
 
 
 @needs_gpu

@@ -189,8 +189,11 @@ def test_float32_within_tolerance():
 
 @pytest.mark.parametrize("scheme", ["KD", "DF"])
 def test_mixed_within_tolerance(scheme):
-    sm, _ = simulate("sod", "gpu", scheme=scheme, gpu_dtype="mixed")
-    s64, _ = simulate("sod", "cpu", scheme=scheme)
+    # h_tol 1e-7 (the mixed floor): at the default 1e-5 the float32 rounding of the
+    # closure's sums flips some particles' stopping step, which moves their H_a by up
+    # to 1e-5 (a legitimate difference far above the pair arithmetic's 6e-8)
+    sm, _ = simulate("sod", "gpu", scheme=scheme, gpu_dtype="mixed", h_tol=1e-7)
+    s64, _ = simulate("sod", "cpu", scheme=scheme, h_tol=1e-7)
     assert sm["failed"] is None
     md = metric_diff(sm["metrics"], s64["metrics"], ("L1_rho", "L1_v", "L1_p", "L1_e"))
     REPORT[f"driver sod {scheme} mixed"] = {"metrics": md}

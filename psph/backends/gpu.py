@@ -136,6 +136,7 @@ def _prefix(dim, nsub=2, dtype=None, kernel=None, av=None, ac=None, compact=Fals
             from ..kernels import get_kernel
             _, _, qcb, gcb = get_kernel(kernel.name[:3] + "2", kernel.dim).packed()
             lines += [f"#define KERNEL_NQB {len(qcb)}", f"#define KERNEL_QCB {_c_list(qcb)}",
+                      f"#define KERNEL_Q0B {float(qcb[0])!r}",
                       f"#define KERNEL_NGB {len(gcb)}", f"#define KERNEL_GCB {_c_list(gcb)}"]
     if av is not None:
         own_av, gc_av = av_gradient(kernel, av_kernel)

@@ -36,6 +36,10 @@ extern "C" __global__ void density(i64 n, i64 n_owned, const i64* __restrict__ o
     for_each_neighbour<true>(active, t, a, P, rr, H2,
         [&](int j, const Vec4& b, preal dx0, preal dx1, preal dx2, preal r2) {
             const preal q = psqrt(r2) * inv_H;
+#if MIXED
+            if (j == t)
+                return;  // the self term: after the walk, in real
+#endif
             s += PR(b.w) * kernel_w(q);
 #if AV_SWITCH
             if (r2 != PR(0.0)) {
@@ -49,6 +53,11 @@ extern "C" __global__ void density(i64 n, i64 n_owned, const i64* __restrict__ o
             }
 #endif
         });
+#if MIXED
+    // the self term m_a W(0) in real (mixed): DF's S_a = rho_a - m_a W(0) cancels it
+    if (active)
+        s += a.w * R(KERNEL_Q0);
+#endif
     if (i < n_owned && !active) {  // FROZEN
 #if AV_SWITCH
         div[i] = 0.0;
@@ -200,6 +209,10 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
             const preal mb = PR(b.w);
             const preal wb = kernel_w_base(q);
             const preal gb = kernel_f_base(q);
+#if MIXED
+            if (j == t)
+                return;  // the self term: after the walk, in real (see density)
+#endif
             sw += mb * wb;
             tq -= mb * q * q * gb;
 #if AV_SWITCH
@@ -224,11 +237,13 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
             // the first pass: every candidate within the search radius; the list gets
             // those with r < max(top_a, top_b), the sums those with r < h
             cnt = go ? 0 : -1;
+            const bool grown = grow > R(0.0);
+            const preal grow_p = PR(grow), hsearch_p = PR(h_search), top_p = PR(top);
             for_each_neighbour<true>(go, t, a, P, rr, PR(h_search * h_search),
                 [&](int j, const Vec4& b, preal dx0, preal dx1, preal dx2, preal r2) {
-                    const real tb = grow > R(0.0) ? pmin(grow * Hs[j], h_search) : h_search;
-                    const real tm = top > tb ? top : tb;
-                    if (r2 < PR(tm * tm)) {
+                    const preal tb = grown ? pmin(grow_p * PR(Hs[j]), hsearch_p) : hsearch_p;
+                    const preal tm = top_p > tb ? top_p : tb;
+                    if (r2 < tm * tm) {
                         if (cnt < K)
                             lists[(i64)cnt * n + t] = j;
                         ++cnt;
@@ -243,6 +258,14 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         }
         if (!go)
             continue;
+#if MIXED
+        // the self pair (q = 0: w~ = Q~(0), w = Q(0), g terms 0), added in real
+        sw += a.w * R(KERNEL_Q0B);
+#if HIGH_ORDER
+        swh += a.w * R(KERNEL_Q0);
+        th += a.w * (R(DIM) * R(KERNEL_Q0));
+#endif
+#endif
         const real F = sigma * sw - target;
         if (F < R(0.0)) {
             b_lo = h;

@@ -44,7 +44,8 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     const Vec4 pa = active ? P[t] : Vec4{};
     const Vec4 va = active ? V[t] : Vec4{};
     const Vec4 ta = active ? T[t] : Vec4{};   // rho, p, c, p / rho^2
-    const preal pa_rho2 = PR(ta.w);
+    const real pa_rho2 = ta.w;             // per particle: real
+    const preal pa_rho2_p = PR(pa_rho2);   // in the pair terms
     // the pair arithmetic's copies of the run's constants (the same values unless mixed)
     const preal normf_p = PR(normf), alpha_p = PR(alpha), beta_p = PR(beta), eps_p = PR(eps);
     const preal alpha_tc_p = PR(alpha_tc), rho_a = PR(ta.x), c_a = PR(ta.z);
@@ -106,7 +107,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
             pi_ab *= PR(0.5) * (sw_a + PR(AS[j]));
 #endif
 #endif
-            const preal coef = mb * (pa_rho2 * f + pb_rho2 * fb_ + pi_ab * fa);
+            const preal coef = mb * (pa_rho2_p * f + pb_rho2 * fb_ + pi_ab * fa);
 #else
             const preal f = kernel_f(r * inv_H) * normf_p;
             const preal rhobar = PR(0.5) * (rho_a + rho_b);
@@ -123,7 +124,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
 #else
             const preal fa = f;
 #endif
-            const preal coef = mb * ((pa_rho2 + pb_rho2) * f + pi_ab * fa);
+            const preal coef = mb * ((pa_rho2_p + pb_rho2) * f + pi_ab * fa);
 #endif
             acc0 -= coef * dx0;
             acc1 -= coef * dx1;
