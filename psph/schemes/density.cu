@@ -35,11 +35,11 @@ extern "C" __global__ void density(i64 n, i64 n_owned, const i64* __restrict__ o
 #endif
     for_each_neighbour<true>(active, t, a, P, rr, H2,
         [&](int j, const Vec4& b, preal dx0, preal dx1, preal dx2, preal r2) {
-            const preal q = psqrt(r2) * inv_H;
 #if MIXED
             if (j == t)
                 return;  // the self term: after the walk, in real
 #endif
+            const preal q = psqrt(r2) * inv_H;
             s += PR(b.w) * kernel_w(q);
 #if AV_SWITCH
             if (r2 != PR(0.0)) {
@@ -205,14 +205,14 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         const preal h2 = PR(h * h);
         const preal inv_hp = PR(inv_h);
         auto sums = [&](int j, const Vec4& b, preal dx0, preal dx1, preal dx2, preal r2) {
-            const preal q = psqrt(r2) * inv_hp;
-            const preal mb = PR(b.w);
-            const preal wb = kernel_w_base(q);
-            const preal gb = kernel_f_base(q);
 #if MIXED
             if (j == t)
                 return;  // the self term: after the walk, in real (see density)
 #endif
+            const preal q = psqrt(r2) * inv_hp;
+            const preal mb = PR(b.w);
+            const preal wb = kernel_w_base(q);
+            const preal gb = kernel_f_base(q);
             sw += mb * wb;
             tq -= mb * q * q * gb;
 #if AV_SWITCH

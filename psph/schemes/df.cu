@@ -74,6 +74,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     int nnb = 0;         // neighbours in the DF sums (0: isolated)
     real p_lo = ta.y, p_hi = ta.y;  // pressure range of the neighbourhood
     const real pa_rho2 = ta.w;
+    const preal pa_rho2_p = PR(pa_rho2);   // in the fallback's pair terms
     real g0 = R(0.0);    // sum m_b (p_a - p_b) r_ab W / (rho_b r^2)
     real g1 = R(0.0);
     real g2 = R(0.0);
@@ -173,7 +174,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
             const Vec4 tb = T[j];
             const preal mb = PR(pb.w);
             const preal vr = pair_vr(va, vb, dx0, dx1, dx2);
-            const preal ck = mb * (PR(pa_rho2) + PR(tb.w)) * fk;
+            const preal ck = mb * (pa_rho2_p + PR(tb.w)) * fk;
             k0 += ck * dx0;
             k1 += ck * dx1;
             k2 += ck * dx2;
