@@ -275,6 +275,8 @@ class Config(Mapping):
         return len(self._values)
 
     def __getattr__(self, name):
+        if name == "_values":  # not yet set (copy, pickle): no recursion
+            raise AttributeError(name)
         try:
             return self._values[name]
         except KeyError:

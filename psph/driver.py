@@ -48,7 +48,7 @@ from .kernels import get_kernel
 from .parallel.comm import SerialComm
 from .parallel.balance import global_cuts, imbalance, weighted_cuts
 from .parallel.domain import Domain
-from .particles import FIELDS, FLUID, to_host
+from .particles import FIELDS, FLUID, array_module, to_host
 from .schemes import SCHEMES
 from .schemes.common import H_NEEDS_WIDER, H_NO_CONVERGENCE
 
@@ -904,7 +904,7 @@ class Simulation:
         particle is fluid (on the GPU a mask index is a scan and a host sync)."""
         if self.all_fluid:
             arr += inc
-        elif isinstance(arr, np.ndarray):  # numpy: the same sums without the gathers
+        elif array_module(arr) is np:  # numpy: the same sums without the gathers
             np.add(arr, inc, out=arr, where=fl if arr.ndim == 1 else fl[:, None])
         else:
             arr[fl] += inc[fl]

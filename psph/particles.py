@@ -53,7 +53,7 @@ def array_module(a):
 
 def to_host(a):
     """A numpy copy (or the array itself) of a numpy or cupy array."""
-    return a.get() if hasattr(a, "get") and not isinstance(a, np.ndarray) else np.asarray(a)
+    return a.get() if array_module(a) is not np else np.asarray(a)
 
 
 class ParticleSet:

@@ -44,13 +44,18 @@ FLOAT64_TOL = 1e-12
 # <= 6e-6 in 3D, 5e-5 in 2D and 2.0e-3 in 1D: DF's weights W / r^2 amplify the float32
 # rounding of the positions (about 6e-8 of the box) for close pairs (r << H), which
 # the random 1D set has.
-_F32 = {"rho": 1e-5, "p": 1e-5, "c": 1e-5, "vsig": 5e-6, "S": 1e-6}
+_F32 = {"rho": 1e-5, "p": 1e-5, "c": 1e-5, "vsig": 5e-6, "S": 1e-6, "av_s": 1e-5}
 FLOAT32_TOL = {"KD": {**_F32, "dv": 3e-5, "de": 3e-5},
                "DF": {**_F32, "dv": 1e-2, "de": 1e-2}}
 #: gpu_dtype = mixed against numba's float64 (the target of the mode: float32 pair terms,
 #: 6e-8 each, summed in float64; a difference formed in float32, or a sum kept in it,
 #: gives 1e-5 and more on these sets)
 MIXED_TOL = 1e-6
+#: zeta_a = sum m (d w + q^2 g) / sum m q^2 g~ of an O4/O6 kernel: its float32 pair terms
+#: change sign and the sum cancels (seen on the CPU simulation: 2.1e-6 in 2D C4O4, 1.6e-6
+#: in 3D C6O6); dv and de of the rhs stay within MIXED_TOL (KD, the mixed backend's own
+#: closure and rhs against float64 numba at h_tol 1e-12: <= 7.8e-7)
+MIXED_ZETA_TOL = 5e-6
 REPORT = {}
 
 
@@ -237,7 +242,10 @@ def _run_both(dim, kernel, scheme, seed, ps_dom=None, cfg_over=None, **opts):
 
 
 def _checked(err, tol):
-    return {f: v for f, v in err.items() if not f.endswith("_plain") and not v < tol.get(f, 0)}
+    """The fields whose error is not below their tolerance (a field without one must be
+    exact: e.g. av_s and the fallback flags where the switch and the fallback are off)."""
+    return {f: v for f, v in err.items()
+            if not f.endswith("_plain") and not (v == 0.0 or v < tol.get(f, 0.0))}
 
 
 @needs_gpu
@@ -397,7 +405,7 @@ def test_mixed_within_1e6(dim, scheme):
         err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i,
                                  cfg_over={**off, "h_tol": 1e-7}, dtype="mixed")
         REPORT[f"mixed adaptive {dim}D {scheme} {kernel}"] = err
-        bad = _checked(err, dict.fromkeys(err, MIXED_TOL))
+        bad = _checked(err, {**dict.fromkeys(err, MIXED_TOL), "zeta": MIXED_ZETA_TOL})
         assert not bad, ("adaptive", kernel, bad)
 
 
@@ -491,6 +499,7 @@ def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, cfg_o
         b.eos(ps)
         b.av_switch_factor(ps)  # a no-op without av_switch
     LAST_GRID["gpu"] = dev.grid
+    LAST_GRID["run"] = (dev, copy.deepcopy(ps0), H, grow)
     assert (st["cpu"]["status"] == 0).all() and (st["gpu"]["status"] == 0).all()
     n = pc.n_owned
     fields = ("rho", "p", "c", "H", "zeta", "av_s")
@@ -545,9 +554,11 @@ def test_adaptive_bitwise_with_cpu_order(dim, scheme):
 @pytest.mark.parametrize("scheme", SCHEMES)
 def test_adaptive_lists_grow_match_numba(dim, scheme):
     """Per-particle bracket tops (grow = 1.7: every root below its top) on both
-    backends: the closure's lists hold r < max(top_a, top_b) and are used (most lists
-    within their capacity); GPU equals numba to rounding, and bit for bit with nsub = 1
-    and fmad off."""
+    backends: the closure's lists hold r < max(top_a, top_b) and are used; GPU equals
+    numba to rounding, and bit for bit with nsub = 1 and fmad off. The first capacity
+    is a guess (2 n_ngb grow^d: these sets start at H_a = H / 2, far above their root,
+    so in 1D a fifth of the lists overflow and walk the grid); the next evaluation's
+    capacity follows the longest list, so the same set evaluated again fits every list."""
     for i, kernel in enumerate(("C2O2", "C4O4", "C6O6")):
         err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i, grow=1.7,
                                  lists=True)
@@ -555,7 +566,13 @@ def test_adaptive_lists_grow_match_numba(dim, scheme):
         g = LAST_GRID["gpu"]
         assert g.K > 0
         used = ((g.lcount >= 0) & (g.lcount <= g.K)).sum()
-        assert int(used) >= 0.9 * g.n_owned, (int(used), g.n_owned, g.K)
+        assert int(used) >= 0.5 * g.n_owned, (int(used), g.n_owned, g.K)
+        dev, pg, H, grow = LAST_GRID["run"]
+        dev.neighbours(pg, H, grow)
+        dev.density(pg)
+        g2 = dev.grid
+        lc = cupy.asnumpy(g2.lcount)  # -1: not an active owned particle
+        assert g2.K >= lc.max() and (lc >= 0).sum() >= 0.9 * g2.n_owned, (g2.K, int(lc.max()))
         bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
         assert not bad, (kernel, bad)
         err = _run_both_adaptive(dim, kernel, scheme, seed=900 + 10 * dim + i, grow=1.7,

@@ -24,7 +24,8 @@ whole time loop runs on the device (neighbour grid, integrator, halos, snapshots
     the shock differences grow about 1e4-fold (float64's 1e-16 rounding gives 1.4e-12
     above), so the pair terms' 6e-8 are expected to give ~6e-4; a sum or difference
     kept in float32 gives float32's percent-level changes.
-Every measured difference goes to $PSPH_GPU_REPORT_DRIVER (JSON) when it is set
+Every run here has mood = false (the GPU backend has no a posteriori fallback: the CPU
+side runs what the GPU runs). Every measured difference goes to $PSPH_GPU_REPORT_DRIVER (JSON) when it is set
 (tools/gpu_check.sh prints them).
 """
 import json
@@ -64,7 +65,10 @@ def simulate(scene, backend, comm=None, **sets):
     from psph.driver import Simulation
     from psph.scenes import get_scene
     cls = get_scene(scene)
-    cfg = resolve(cls, {}, {"progress": "false", **{k: str(v) for k, v in sets.items()}})
+    # mood = false on both backends: the a posteriori fallback is the CPU backend's only
+    # (the GPU run logs "mood: off"), so the CPU side runs what the GPU runs
+    cfg = resolve(cls, {}, {"progress": "false", "mood": "false",
+                            **{k: str(v) for k, v in sets.items()}})
     sim = Simulation(cls(cfg), cfg, comm=comm, backend=backend)
     summary = sim.run()
     ps = sim.ps.host_copy()

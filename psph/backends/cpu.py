@@ -23,6 +23,7 @@ from numba import njit, prange
 
 from ..config import av_floor, eta_d
 from ..kernels import get_kernel
+from ..particles import array_module
 from ..schemes import SCHEMES
 from ..schemes.common import pair_r2
 
@@ -359,7 +360,7 @@ def balsara_av_s(xp, backend, ps, switch) -> None:
     switch(xp, backend.div[:n], backend.curl[:n], xp.asarray(ps.c[:n]),
            xp.asarray(H) if backend.adaptive else H, cfg.av_switch_eps, s_min, s)
     s = xp.where(xp.asarray(ps.kind[:n]) == 1, 1.0, s)
-    if isinstance(ps.av_s, np.ndarray) and xp is not np:
+    if array_module(ps.av_s) is np and xp is not np:
         ps.av_s[:n] = s.get()
     else:
         ps.av_s[:n] = s

@@ -55,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..particles import array_module
 from .cpu import MAX_CELLS_PER_AXIS
 
 _BACKENDS_DIR = Path(__file__).resolve().parent
@@ -394,7 +395,7 @@ class GPUBackend:
 
     @staticmethod
     def _on_host(ps) -> bool:
-        return isinstance(ps.x, np.ndarray)
+        return array_module(ps.x) is np
 
     def _xmin3(self):
         xm = self.grid.xmin

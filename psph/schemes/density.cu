@@ -273,6 +273,17 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
             b_hi = h;
             hi_seen = true;
         }
+#if MIXED
+        // float32 pair arithmetic makes F a step function of h (q = r float(1 / h) moves
+        // in steps of up to 1.2e-7 of q): Newton's step may never fall below tol h, so a
+        // bracket narrower than tol h also ends the closure (its h is within that of the
+        // computed F's sign change)
+        if (hi_seen && b_hi - b_lo < tol * h) {
+            done = true;
+            go = false;
+            continue;
+        }
+#endif
         const real step = tq > R(0.0) ? -F * h / (sigma * tq) : h;
         if (pabs(step) < tol * h) {
             done = true;
