@@ -13,3 +13,8 @@ if os.environ.get("PSPH_CUDA_SIM", "") not in ("", "0"):
     import cudasim
 
     cudasim.install()
+
+    from psph.backends import gpu_available
+
+    if not gpu_available():  # the GPU tests would all skip: a tier that cannot fail
+        raise RuntimeError("PSPH_CUDA_SIM is set but psph does not see the simulated GPU")
