@@ -3,8 +3,11 @@ sources and psph.backends.gpu run, and their tests with them, on a machine witho
 GPU (CI, a laptop). Test infrastructure only: psph never imports it.
 
     PSPH_CUDA_SIM=1 python -m pytest tests/test_gpu.py tests/test_gpu_driver.py
+    PSPH_CUDA_SIM=1 PYTHONPATH=tests/simsite python -m psph.run sphere --backend gpu
+    PSPH_CUDA_SIM=1 PYTHONPATH=$PWD/tests/simsite bash tools/gpu_check.sh
 
-(tests/conftest.py calls :func:`install` when that variable is set.)
+(tests/conftest.py, and tests/simsite/sitecustomize.py in every Python process started
+with that directory on PYTHONPATH, call :func:`install` when the variable is set.)
 
 What it does
 - ``cupy`` becomes this module: arrays are numpy arrays of the subclass :class:`ndarray`
@@ -444,3 +447,4 @@ def install():
         pass
     sys.modules["cupy"] = me
     return me
+

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every GPU check in one call, ending with one table (tier, passed / failed / skipped,
-# the largest relative difference GPU vs CPU measured in float64 and float32):
+# the largest relative difference GPU vs CPU measured in float64, float32 and mixed):
 #   unit     tests/test_gpu.py: NVRTC compiles every specialisation; single evaluations
 #            (density, EOS, KD/DF right-hand sides) against numba, every kernel/dim
 #   driver   tests/test_gpu_driver.py: whole runs (sod, small sphere, restart, float32)
@@ -11,6 +11,9 @@
 # Without a GPU everything that needs one is reported as skipped (NVRTC compile tests
 # still run where CuPy and NVRTC are installed).
 # Usage (repo root): [PY=python3] [OUT=/tmp/gpu_check] bash tools/gpu_check.sh
+# On a machine without a GPU, PSPH_CUDA_SIM=1 PYTHONPATH=$PWD/tests/simsite runs it all on
+# the CPU simulation of tests/cudasim.py (the kernels' logic, not the device); the
+# table then says SIMULATED.
 # Uses the python in $PY as it is (cupy, numba, h5py, mpi4py, pytest); installs nothing.
 set -uo pipefail
 PY=${PY:-python3}
@@ -53,9 +56,10 @@ echo "== compare: psph.run on cpu and gpu (tools/compare_runs.py)"
 : > "$OUT/compare.txt"
 if [ "$HAVE_GPU" = 1 ]; then
     W=$OUT/runs
-    SPH="--set n_particles=20000 --set kernel=C4O2 --set scheme=KD --set t_end=0.3 --set progress=false"
+    # mood = false on both: the a posteriori fallback is the CPU backend's only
+    SPH="--set n_particles=20000 --set kernel=C4O2 --set scheme=KD --set t_end=0.3 --set progress=false --set mood=false"
     for b in cpu gpu; do
-        $PY -m psph.run sod --backend $b --set progress=false -o "$W/sod_$b" > "$W.sod_$b.log" 2>&1 \
+        $PY -m psph.run sod --backend $b --set progress=false --set mood=false -o "$W/sod_$b" > "$W.sod_$b.log" 2>&1 \
             || echo "run sod $b: FAILED (see $W.sod_$b.log)" >> "$OUT/compare.txt"
         $PY -m psph.run sphere --backend $b $SPH -o "$W/sph_$b" > "$W.sph_$b.log" 2>&1 \
             || echo "run sphere $b: FAILED (see $W.sph_$b.log)" >> "$OUT/compare.txt"
@@ -98,19 +102,18 @@ def walk(obj, key=""):
 
 
 def max_rel(report_path):
-    """(float64 max, float32 max) over a JSON report; '_plain' fields (DF before the
-    S_a normalisation, see tests/test_gpu.py) and absolute restart differences left out."""
+    """(float64, float32, mixed) maxima over a JSON report; '_plain' fields (DF before
+    the S_a normalisation, see tests/test_gpu.py) and absolute restart differences left
+    out."""
     if not report_path.exists():
-        return None, None
-    f64 = f32 = None
+        return None, None, None
+    best = {"float64": None, "float32": None, "mixed": None}
     for k, v in walk(json.loads(report_path.read_text())):
         if k.endswith("_plain") or "max_abs_diff" in k:
             continue
-        if "float32" in k:
-            f32 = v if f32 is None else max(f32, v)
-        else:
-            f64 = v if f64 is None else max(f64, v)
-    return f64, f32
+        kind = "float32" if "float32" in k else "mixed" if "mixed" in k else "float64"
+        best[kind] = v if best[kind] is None else max(best[kind], v)
+    return best["float64"], best["float32"], best["mixed"]
 
 
 def fmt(v):
@@ -122,22 +125,35 @@ for tier, xml, rep in (("unit (tests/test_gpu.py)", "unit.xml", "unit_report.jso
                        ("driver (tests/test_gpu_driver.py)", "driver.xml", "driver_report.json"),
                        ("mpi: 2 ranks, one GPU", "mpi.xml", None)):
     c = counts(out / xml)
-    f64, f32 = max_rel(out / rep) if rep else (None, None)
+    f64, f32, fmx = max_rel(out / rep) if rep else (None, None, None)
     if c is None:
         skip = (out / "mpi.skip").read_text().strip() if (out / "mpi.skip").exists() else "did not run"
-        rows.append((tier, "", "", f"all ({skip})", "", ""))
+        rows.append((tier, "", "", f"all ({skip})", "", "", ""))
     else:
-        rows.append((tier, *map(str, c), fmt(f64), fmt(f32)))
+        rows.append((tier, *map(str, c), fmt(f64), fmt(f32), fmt(fmx)))
 cmp_txt = (out / "compare.txt").read_text() if (out / "compare.txt").exists() else ""
 if not have_gpu:
-    rows.append(("compare (psph.run cpu vs gpu)", "", "", "all (no GPU)", "", ""))
+    rows.append(("compare (psph.run cpu vs gpu)", "", "", "all (no GPU)", "", "", ""))
 else:
-    diffs = [float(x) for x in re.findall(r"max \|diff\| / max \|f\| = (\S+)", cmp_txt)]
-    n_fail = cmp_txt.count("FAILED")
-    n_ok = len(re.findall(r"^## ", cmp_txt, re.M)) - cmp_txt.count("compare sod: FAILED") - cmp_txt.count("compare sph: FAILED")
-    rows.append(("compare (psph.run cpu vs gpu)", str(max(n_ok, 0)), str(n_fail), "0",
-                 fmt(max(diffs) if diffs else None), ""))
-head = ("tier", "passed", "failed", "skipped", "max rel diff float64", "max rel diff float32")
+    # a compared run passes when every field agrees to 1e-9 of its largest value (the
+    # driver tests' F64_PARTICLE_TOL: float64 rounding grown over a run)
+    n_ok = n_fail = 0
+    diffs = []
+    for block in re.split(r"^## ", cmp_txt, flags=re.M)[1:]:
+        d = [float(x) for x in re.findall(r"max \|diff\| / max \|f\| = (\S+)", block)]
+        diffs += d
+        if d and max(d) < 1e-9 and "FAILED" not in block:
+            n_ok += 1
+        else:
+            n_fail += 1
+    n_fail += len(re.findall(r"^run .*FAILED", cmp_txt, re.M))
+    rows.append(("compare (psph.run cpu vs gpu, < 1e-9)", str(n_ok), str(n_fail), "0",
+                 fmt(max(diffs) if diffs else None), "", ""))
+head = ("tier", "passed", "failed", "skipped", "max rel diff float64", "float32", "mixed")
+import os
+if os.environ.get("PSPH_CUDA_SIM", "") not in ("", "0"):
+    print("\nSIMULATED GPU (tests/cudasim.py: the CUDA sources compiled by g++ and run on "
+          "the CPU): not a device result")
 print("\n| " + " | ".join(head) + " |\n|" + "---|" * len(head))
 for r in rows:
     print("| " + " | ".join(r) + " |")
