@@ -54,7 +54,16 @@ class Param:
             elif self.type is int:
                 if isinstance(raw, bool) or (isinstance(raw, float) and not raw.is_integer()):
                     raise ValueError
-                v = int(raw)
+                if isinstance(raw, str):
+                    try:
+                        v = int(raw)
+                    except ValueError:  # "1e6", "2.5e5": a whole number in float notation
+                        f = float(raw)
+                        if not (f.is_integer() and abs(f) < 2 ** 53):
+                            raise
+                        v = int(f)
+                else:
+                    v = int(raw)
             elif self.type is float:
                 if isinstance(raw, bool):
                     raise ValueError

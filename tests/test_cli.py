@@ -29,6 +29,8 @@ def run_cli(args, capsys):
     (["sod", "--set", "H=nan"], "must be a finite number"),
     (["sod", "--set", "av=maybe"], "av='maybe' is not a valid bool"),
     (["sod", "--set", "n_sph=10.5"], "n_sph='10.5' is not a valid int"),
+    (["sod", "--set", "n_sph=1.05e1"], "n_sph='1.05e1' is not a valid int"),
+    (["sod", "--set", "n_sph=1e400"], "n_sph='1e400' is not a valid int"),
     (["sod", "--set", "H"], "not of the form KEY=VALUE"),
     (["sod", "--set", "x0=2"], "x0=2.0 is out of range"),
     (["sod", "--set", "integrator=euler"], "allowed: leapfrog, rk2"),
@@ -134,3 +136,11 @@ def test_module_entry_point():
     r = subprocess.run([sys.executable, "-m", "psph.run", "nosuch"], capture_output=True, text=True)
     assert r.returncode == 2 and "unknown scene 'nosuch'" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_whole_numbers_in_float_notation_are_ints():
+    """--set n_particles=1e6 means 1000000 (as users write it); 1.05e1 is refused above."""
+    from psph.config import resolve
+    from psph.scenes import get_scene
+    cfg = resolve(get_scene("sphere"), {}, {"n_particles": "1e6", "n_ngb": "80"})
+    assert cfg.n_particles == 1000000 and isinstance(cfg.n_particles, int)

@@ -7,7 +7,7 @@
 # Each run is limited to T_RUN seconds (a run stopped there has no summary.json and is
 # listed as such); snapshots other than the last are deleted (8M: GBs each).
 set -uo pipefail
-export PYTHONPATH=$PWD PYTHONUNBUFFERED=1 NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-/tmp/nbcache}
+export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-/tmp/nbcache}
 OUT=${OUT:-/tmp/gpu_spheres}; mkdir -p "$OUT"
 PY=${PY:-python3}
 W=${W:-/tmp/gpu_spheres_runs}
