@@ -219,9 +219,49 @@ def _build(code: str, options) -> tuple:
 
 # -- arrays ---------------------------------------------------------------------------
 class ndarray(np.ndarray):
-    """A 'device' array: a numpy array with CuPy's ``get()``."""
+    """A 'device' array: a numpy array with CuPy's ``get()``. As in CuPy, a reduction
+    or an element index gives a 0-d device array, not a host scalar, so every value the
+    host reads passes through :data:`HOST_READS` (``get``, ``float()``, ``int()``,
+    ``bool()``, ``item``, ``tolist``): what a real device makes a synchronisation."""
+
+    def __array_wrap__(self, arr, context=None, return_scalar=False):
+        return np.ndarray.__array_wrap__(self, arr, context, False)
+
+    def __getitem__(self, key):
+        if _has_mask(key):  # a boolean-mask index: its size is read back (CuPy syncs)
+            _host_read("mask index")
+        out = np.ndarray.__getitem__(self, key)
+        return out if isinstance(out, np.ndarray) else np.asarray(out).view(ndarray)
+
+    def _read(self, name):
+        _host_read(name)
+
+    def __float__(self):
+        self._read("float")
+        return float(np.asarray(self).item())
+
+    def __int__(self):
+        self._read("int")
+        return int(np.asarray(self).item())
+
+    def __index__(self):
+        self._read("index")
+        return int(np.asarray(self).item())
+
+    def __bool__(self):
+        self._read("bool")
+        return bool(np.asarray(self).item())
+
+    def item(self, *a):
+        self._read("item")
+        return np.asarray(self).item(*a)
+
+    def tolist(self):
+        self._read("tolist")
+        return np.asarray(self).tolist()
 
     def get(self, stream=None, out=None):
+        self._read("get")
         a = np.array(self, copy=True).view(np.ndarray)
         if out is not None:
             out[...] = a
@@ -230,6 +270,27 @@ class ndarray(np.ndarray):
 
 
 ndarray.__module__ = "cupy._simulated"
+#: None, or a list that every host read of a device value appends (what, where) to
+HOST_READS = None
+#: functions whose result's size depends on the data: the host reads it (CuPy syncs)
+_SIZED = {"flatnonzero", "nonzero", "argwhere", "unique", "extract", "compress"}
+
+
+def _has_mask(key) -> bool:
+    keys = key if isinstance(key, tuple) else (key,)
+    return any(isinstance(k, np.ndarray) and k.dtype == np.bool_ for k in keys)
+
+
+def _host_read(name):
+    if HOST_READS is None:
+        return
+    import traceback
+    site = "?"
+    for fr in reversed(traceback.extract_stack()[:-2]):
+        if "cudasim" not in fr.filename and "/numpy/" not in fr.filename and not fr.filename.endswith("particles.py"):
+            site = f"{Path(fr.filename).name}:{fr.lineno} {(fr.line or '').strip()[:80]}"
+            break
+    HOST_READS.append((name, site))
 
 
 def _dev(x):
@@ -243,7 +304,11 @@ def _dev(x):
 
 
 def _wrap(fn):
+    sized = getattr(fn, "__name__", "") in _SIZED
+
     def wrapped(*args, **kw):
+        if sized:
+            _host_read(fn.__name__)
         return _dev(fn(*args, **kw))
     wrapped.__name__ = getattr(fn, "__name__", "f")
     return wrapped
