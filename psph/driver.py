@@ -127,6 +127,11 @@ class Simulation:
         self._mood_init()
         if getattr(self.backend, "xp", np) is not np:
             self.timers.sync = self.backend.xp.cuda.Device().synchronize
+        # a device backend without mood: the state and rhs checks and the time step
+        # limits of an evaluation are read back in one transfer (_device_tail), and the
+        # next search radius's H_a statistics with them (self._h_local)
+        self.device_checks = getattr(self.backend, "xp", np) is not np and not self.mood_on
+        self._h_local = None
         lo, hi, periodic = scene.box()
         self.domain = Domain(self.comm, scene.dim, lo, hi, periodic, cfg.H)
         self.t = 0.0
@@ -212,10 +217,15 @@ class Simulation:
         if not self.adaptive:
             return self.cfg.H
         n = self.ps.n_owned
-        H = self.ps.H[:n]
-        hmax = self.comm.allreduce(float(H.max()) if n else 0.0, "max")
-        hmean = (self.comm.allreduce(float(H.sum()) if n else 0.0)
-                 / max(self.comm.allreduce(int(n)), 1))
+        if self._h_local is not None:  # this rank's (max, sum, count) from _device_tail
+            hmax_l, hsum_l, n_l = self._h_local
+            self._h_local = None
+        else:
+            H = self.ps.H[:n]
+            hmax_l, hsum_l, n_l = (float(H.max()) if n else 0.0), (float(H.sum()) if n else 0.0), n
+        # (the global values do not change when particles migrate between ranks)
+        hmax = self.comm.allreduce(hmax_l, "max")
+        hmean = self.comm.allreduce(hsum_l) / max(self.comm.allreduce(int(n_l)), 1)
         if not hmax > 0:
             hmax = hmean = self.cfg.H
         self.h_limit = self.cfg.h_cap * hmean if self.cfg.h_cap > 0 else np.inf
@@ -298,16 +308,21 @@ class Simulation:
         with T("eos"):
             b.eos(ps)
             b.av_switch_factor(ps)
-        self._check_state()
+        if not self.device_checks:
+            self._check_state()
         with T("halos_rho"):
             d.update_halos(ps, self.halo_fields)
         n = ps.n_owned
         old = (ps.dv[:n].copy(), ps.de[:n].copy())
         with T("rhs"):
             diag = b.rhs(ps)
-        self._check_rhs(diag)
-        with T("dt"):
-            self.dt_next = self._dt(diag)
+        if self.device_checks:
+            with T("dt"):
+                self._device_tail(diag)
+        else:
+            self._check_rhs(diag)
+            with T("dt"):
+                self.dt_next = self._dt(diag)
         self._check_dt()
         return old
 
@@ -333,9 +348,16 @@ class Simulation:
     def _fail(self, bad_local, what):
         """Collective: if any rank has a bad particle, raise with the first one's
         description (the lowest rank that has one)."""
-        n_bad = self.comm.allreduce(int(len(bad_local)))
+        self._fail_n(int(len(bad_local)), lambda: bad_local, what)
+
+    def _fail_n(self, n_local, find, what):
+        """As _fail, from this rank's count of bad particles; ``find()`` gives their
+        indices (called only where the count is not 0: a device index search is a host
+        synchronisation)."""
+        n_bad = self.comm.allreduce(int(n_local))
         if n_bad == 0:
             return
+        bad_local = find() if n_local else np.zeros(0, np.int64)
         ps = self.ps
         msg = None
         if len(bad_local):
@@ -358,14 +380,19 @@ class Simulation:
         cap (H_a = width = h_limit) is capped, not widened."""
         xp = self.ps.xp
         status = st["status"]
-        wider = xp.flatnonzero(status == H_NEEDS_WIDER)
-        stuck = xp.flatnonzero(status == H_NO_CONVERGENCE)
-        self.h_iters = (int(st["iters"].sum()), self.ps.n_owned)
+        is_wider, is_stuck = status == H_NEEDS_WIDER, status == H_NO_CONVERGENCE
+        # the three counts in one host read (a device backend synchronises once)
+        n_w, n_s, iters = (int(c) for c in to_host(xp.stack(
+            [is_wider.sum(dtype=np.int64), is_stuck.sum(dtype=np.int64),
+             st["iters"].sum(dtype=np.int64)])).tolist())
+        self.h_iters = (iters, self.ps.n_owned)
         ps = self.ps
-        self._fail(stuck, lambda i: f"no converged support radius after h_iter_max = "
-                                    f"{self.cfg.h_iter_max} iterations (H = {float(ps.H[i]):.6g}); "
-                                    "raise h_iter_max or h_tol")
-        n_wider = self.comm.allreduce(int(len(wider)))
+        self._fail_n(n_s, lambda: xp.flatnonzero(is_stuck),
+                     lambda i: f"no converged support radius after h_iter_max = "
+                               f"{self.cfg.h_iter_max} iterations (H = {float(ps.H[i]):.6g}); "
+                               "raise h_iter_max or h_tol")
+        n_wider = self.comm.allreduce(n_w)
+        wider = xp.flatnonzero(is_wider) if n_w else xp.zeros(0, np.int64)
         # a root beyond the top: H_a = top; below width it can still grow
         n_grow = self.comm.allreduce(int((ps.H[wider] < width).sum())) if n_wider else 0
         if n_wider and width >= self.h_limit and not n_grow:
@@ -384,10 +411,18 @@ class Simulation:
             self._mood_density()
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         rho, p = ps.rho[:n], ps.p[:n]
-        bad = xp.flatnonzero(~(rho > 0) | ~(p > 0) | ~xp.isfinite(rho) | ~xp.isfinite(p)
-                             | ~xp.isfinite(ps.e[:n]))
-        self._fail(bad, lambda i: f"rho = {float(rho[i]):.6g}, p = {float(p[i]):.6g}, "
-                                  f"e = {float(ps.e[i]):.6g}")
+        bad = xp.flatnonzero(self._bad_state())
+        self._fail(bad, self._what_state)
+
+    def _bad_state(self):
+        """Owned particles whose rho, p or e is not finite and positive (rho, p)."""
+        ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
+        rho, p = ps.rho[:n], ps.p[:n]
+        return ~(rho > 0) | ~(p > 0) | ~xp.isfinite(rho) | ~xp.isfinite(p) | ~xp.isfinite(ps.e[:n])
+
+    def _what_state(self, i):
+        ps = self.ps
+        return f"rho = {float(ps.rho[i]):.6g}, p = {float(ps.p[i]):.6g}, e = {float(ps.e[i]):.6g}"
 
     def _check_kept(self):
         """The state kept after the corrector (the evaluation checked the predicted
@@ -418,6 +453,10 @@ class Simulation:
                 self.fluid_evals += int(fluid.sum())
             ok &= ~fluid | keep
         bad = xp.flatnonzero(~ok)
+        self._fail(bad, self._what_rhs(S))
+
+    def _what_rhs(self, S):
+        ps = self.ps
 
         def what(i):
             s = ""
@@ -426,48 +465,103 @@ class Simulation:
                      f"{float(ps.m[i]) * self.kernel.w0(float(ps.H[i])):.6g}; DF needs "
                      f"S_a > {S_MIN_REL:g} rho: try s_floor=0.1 or scheme=KD) ")
             return s + f"dv = {to_host(ps.dv[i])}, de = {float(ps.de[i]):.6g}"
-        self._fail(bad, what)
+        return what
+
+    def _device_tail(self, diag) -> None:
+        """The end of an evaluation on a device backend (mood off): the state checks
+        (_check_state), the rhs checks and fallback counters (_check_rhs), the time
+        step's reductions (_dt) and the next search radius's H_a statistics, formed on
+        the device and read back in ONE transfer; a failure's index search runs only
+        where a count is not 0. The same checks, messages and time step as the host
+        path (which checks the state before the rhs; here the rhs of a bad state is
+        formed, then the state's failure is raised first)."""
+        ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
+        bad_state = self._bad_state()
+        fluid = ps.kind[:n] == FLUID
+        ok = xp.isfinite(ps.dv[:n]).all(axis=1) & xp.isfinite(ps.de[:n])
+        S, fb = diag.get("S"), diag.get("fallback")
+        n_fb = n_fluid = 0
+        if S is not None:
+            keep = (S == 0) | (S > S_MIN_REL * ps.rho[:n])
+            if fb is not None:
+                keep |= fb.astype(bool)
+                n_fb = xp.where(fluid, fb, 0).sum(dtype=np.int64)
+                n_fluid = fluid.sum(dtype=np.int64)
+            ok &= ~fluid | keep
+        terms = self._dt_terms(diag)
+        keys = sorted(terms)
+        h_stats = [ps.H[:n].max(), ps.H[:n].sum()] if (self.adaptive and n) else []
+        vals = ([bad_state.sum(dtype=np.int64), (~ok).sum(dtype=np.int64), n_fb, n_fluid]
+                + [terms[k] for k in keys] + h_stats)
+        got = to_host(xp.stack([xp.asarray(v, dtype=np.float64) for v in vals])).tolist()
+        self._fail_n(int(got[0]), lambda: xp.flatnonzero(bad_state), self._what_state)
+        if fb is not None:
+            self.fallback_count += int(got[2])
+            self.fluid_evals += int(got[3])
+        self._fail_n(int(got[1]), lambda: xp.flatnonzero(~ok), self._what_rhs(S))
+        if self.adaptive:
+            self._h_local = (got[-2], got[-1], n) if n else (0.0, 0.0, 0)
+        self.dt_next = self._dt_from(dict(zip(keys, got[4:4 + len(keys)])))
 
     def _dt(self, diag):
         """The next step: cfg.dt (fixed) or the Courant and force limits (courant),
         then in both modes at most c_e e_a / |de_a/dt| over particles that cool (the
         step cannot take e below (1 - c_e) e); global minimum."""
+        return self._dt_from({k: float(v) for k, v in self._dt_terms(diag).items()})
+
+    def _dt_terms(self, diag) -> dict:
+        """The reductions over owned particles the time step needs (scalars of the
+        particles' array module: on a device, _device_tail reads them with the checks):
+        adaptive courant t_c = min (H_a/2) / vsig_a, t_f = min sqrt((H_a/2) / |a_a|);
+        fixed-H courant the largest vsig and |a|^2; c_e > 0: t_e = min e / |de/dt| over
+        the fluid particles that cool. None where there are no owned particles."""
+        cfg, ps = self.cfg, self.ps
+        n = ps.n_owned
+        out = {}
+        if not n:
+            return out
+        xp = ps.xp
+        if cfg.dt_mode == "courant":
+            if self.adaptive:  # per particle: cfl (H_a/2) / vsig_a, cfl sqrt((H_a/2) / |a_a|)
+                H = ps.H[:n]
+                fl = ps.kind[:n] == FLUID
+                with np.errstate(divide="ignore"):
+                    vs = diag["vsig"]
+                    out["t_c"] = xp.where(fl & (vs > 0), 0.5 * H / xp.where(vs > 0, vs, 1.0),
+                                          np.inf).min()
+                    acc = xp.sqrt((ps.dv[:n] ** 2).sum(axis=1))
+                    out["t_f"] = xp.where(fl & (acc > 0),
+                                          xp.sqrt(0.5 * H / xp.where(acc > 0, acc, 1.0)),
+                                          np.inf).min()
+            else:
+                out["vsig"] = diag["vsig"].max()
+                out["amax2"] = ((ps.dv[:n] ** 2).sum(axis=1)).max()
+        if cfg.c_e > 0:
+            e, de = ps.e[:n], ps.de[:n]
+            cool = (ps.kind[:n] == FLUID) & (de < 0)
+            out["t_e"] = xp.where(cool, e / xp.where(cool, -de, 1.0), np.inf).min()
+        return out
+
+    def _dt_from(self, terms) -> float:
+        """The time step from the host values of _dt_terms (collective)."""
         cfg = self.cfg
-        n = self.ps.n_owned
-        dt = self._dt_limits(diag) if cfg.dt_mode == "courant" else cfg.dt
-        if cfg.c_e > 0 and n:
-            xp, e, de = self.ps.xp, self.ps.e[:n], self.ps.de[:n]
-            cool = (self.ps.kind[:n] == FLUID) & (de < 0)
-            t_e = float(xp.where(cool, e / xp.where(cool, -de, 1.0), np.inf).min())
-            dt = min(dt, cfg.c_e * t_e)
+        dt = cfg.dt
+        if cfg.dt_mode == "courant":
+            if self.adaptive:
+                if "t_c" in terms:
+                    dt = min(dt, cfg.cfl * terms["t_c"], cfg.cfl * terms["t_f"])
+            else:
+                vsig = terms.get("vsig", 0.0)
+                amax = terms.get("amax2", 0.0) ** 0.5
+                if vsig > 0:
+                    dt = min(dt, cfg.cfl * 0.5 * cfg.H / vsig)
+                if amax > 0:
+                    dt = min(dt, cfg.cfl * np.sqrt(0.5 * cfg.H / amax))
+        if "t_e" in terms:
+            dt = min(dt, cfg.c_e * terms["t_e"])
         if cfg.dt_mode == "fixed" and cfg.c_e == 0:
             return dt
         return self.comm.allreduce(dt, "min")
-
-    def _dt_limits(self, diag):
-        cfg = self.cfg
-        n = self.ps.n_owned
-        dt = cfg.dt
-        if self.adaptive:  # per particle: cfl (H_a/2) / vsig_a, cfl sqrt((H_a/2) / |a_a|)
-            if n:
-                xp, H = self.ps.xp, self.ps.H[:n]
-                fl = self.ps.kind[:n] == FLUID
-                with np.errstate(divide="ignore"):
-                    vs = diag["vsig"]
-                    t_c = float(xp.where(fl & (vs > 0), 0.5 * H / xp.where(vs > 0, vs, 1.0),
-                                         np.inf).min())
-                    acc = xp.sqrt((self.ps.dv[:n] ** 2).sum(axis=1))
-                    t_f = float(xp.where(fl & (acc > 0), xp.sqrt(0.5 * H / xp.where(acc > 0, acc, 1.0)),
-                                         np.inf).min())
-                dt = min(dt, cfg.cfl * t_c, cfg.cfl * t_f)
-            return dt
-        vsig = float(diag["vsig"].max()) if n else 0.0
-        amax = float(((self.ps.dv[:n] ** 2).sum(axis=1)).max()) ** 0.5 if n else 0.0
-        if vsig > 0:
-            dt = min(dt, cfg.cfl * 0.5 * cfg.H / vsig)
-        if amax > 0:
-            dt = min(dt, cfg.cfl * np.sqrt(0.5 * cfg.H / amax))
-        return dt
 
     # -- integrators --------------------------------------------------------------------
     def step(self, dt):
@@ -877,6 +971,7 @@ class Simulation:
 
     def _restore_state(self, saved) -> None:
         arrays, n, self.t, self.step_no, self.dt_next, cuts, n_bal = saved
+        self._h_local = None  # the H_a statistics are those of the state left
         for k, a in arrays.items():
             setattr(self.ps, k, a.copy())
         self.ps.n_owned = n

@@ -202,3 +202,90 @@ def test_mixed_within_tolerance(scheme):
     md = metric_diff(sm["metrics"], s64["metrics"], ("L1_rho", "L1_v", "L1_p", "L1_e"))
     REPORT[f"driver sod {scheme} mixed"] = {"metrics": md}
     assert max(md.values()) < 1e-3, md
+
+
+def _gpu_sod(**sets):
+    from psph.config import resolve
+    from psph.driver import Simulation
+    from psph.scenes import get_scene
+    cls = get_scene("sod")
+    cfg = resolve(cls, {}, {"progress": "false", "mood": "false", "n_sph": "400",
+                            **{k: str(v) for k, v in sets.items()}})
+    return Simulation(cls(cfg), cfg, backend="gpu")
+
+
+@pytest.mark.parametrize("h_mode", ["adaptive", "fixed"])
+def test_device_tail_equals_the_host_checks(h_mode):
+    """The device path's end of an evaluation (one host read: state and rhs checks,
+    fallback counters, the time step's reductions, the next search radius's H_a
+    statistics) gives the host path's time step and failure messages."""
+    import cupy
+    from psph.driver import S_MIN_REL, SimulationFailure
+    sim = _gpu_sod(scheme="DF", h_mode=h_mode, c_e=0.3, dt_mode="courant")
+    assert sim.device_checks
+    ps, n = sim.ps, sim.ps.n_owned
+    rng = np.random.default_rng(3)
+    ps.dv[:n] = cupy.asarray(rng.normal(size=(n, 1)))
+    ps.de[:n] = cupy.asarray(rng.normal(size=n))
+    diag = {"vsig": cupy.asarray(rng.uniform(0.5, 2.0, n)), "S": ps.rho[:n] * 0.5,
+            "fallback": cupy.asarray((rng.uniform(size=n) < 0.3).astype(np.uint8))}
+    f0, e0 = sim.fallback_count, sim.fluid_evals
+    sim._device_tail(diag)
+    assert sim.dt_next == sim._dt(diag)
+    fb = cupy.asnumpy(diag["fallback"])
+    fluid = cupy.asnumpy(ps.kind[:n]) == 0
+    assert sim.fallback_count - f0 == int(fb[fluid].sum()) and sim.fluid_evals - e0 == int(fluid.sum())
+    if h_mode == "adaptive":
+        H = cupy.asnumpy(ps.H[:n])
+        assert sim._h_local == (H.max(), H.sum(), n)
+    else:
+        assert sim._h_local is None
+    i = int(np.flatnonzero(fluid)[5])
+    bad = dict(diag, S=diag["S"].copy(), fallback=cupy.zeros(n, cupy.uint8))
+    bad["S"][i] = 1e-3 * S_MIN_REL * ps.rho[i]
+    msgs = []
+    for check in (lambda: sim._device_tail(bad), lambda: sim._check_rhs(bad)):
+        with pytest.raises(SimulationFailure, match="S_a = ") as exc:
+            check()
+        msgs.append(str(exc.value))
+    assert msgs[0] == msgs[1]
+    ps.p[i] = -1.0
+    msgs = []
+    for check in (lambda: sim._device_tail(diag), lambda: sim._check_state()):
+        with pytest.raises(SimulationFailure, match="p = -1") as exc:
+            check()
+        msgs.append(str(exc.value))
+    assert msgs[0] == msgs[1]
+
+
+def test_host_reads_per_step():
+    """On the simulated GPU (tests/cudasim.py counts every host read of a device value,
+    which a device makes a synchronisation): a leapfrog step of the one-rank sphere
+    reads back at most 5 values in adaptive mode (grid: bounding box, cell count; the
+    closure's counts; the evaluation's checks and time step; the kept state's check)
+    and 4 with fixed H. Before the checks were batched: 16 and 11."""
+    import cupy
+    if not hasattr(cupy, "HOST_READS"):
+        pytest.skip("counts host reads on the simulated GPU only (PSPH_CUDA_SIM=1)")
+    per_step = {}
+    for h_mode, bound in (("adaptive", 5), ("fixed", 4)):
+        counts = []
+        for t_end in (0.02, 0.08):
+            from psph.config import resolve
+            from psph.driver import Simulation
+            from psph.scenes import get_scene
+            cls = get_scene("sphere")
+            cfg = resolve(cls, {}, {"progress": "false", "mood": "false", "n_particles": "3000",
+                                    "t_end": str(t_end), "snap_dt": "10", "h_mode": h_mode})
+            sim = Simulation(cls(cfg), cfg, backend="gpu")
+            cupy.HOST_READS = []
+            try:
+                steps = sim.run()["steps"]
+                counts.append((steps, len(cupy.HOST_READS)))
+            finally:
+                cupy.HOST_READS = None
+        (s1, r1), (s2, r2) = counts
+        assert s2 > s1
+        per_step[h_mode] = (r2 - r1) / (s2 - s1)
+        assert per_step[h_mode] <= bound, (h_mode, per_step)
+    REPORT["host reads per step (simulated)"] = per_step
