@@ -73,25 +73,57 @@ class TimeStepCollapse(SimulationFailure):
 
 
 class Timers:
-    """Wall seconds per stage name. With ``sync`` (the GPU backend's device
-    synchronisation) each stage waits for its device work, so a stage's time is its
-    own and not that of the next host synchronisation."""
+    """Seconds per stage name: wall time on the host; with ``cuda`` (a device backend's
+    ``cupy.cuda``) device time instead, from a pair of CUDA events around each stage,
+    without a synchronisation: the events are read when ``total`` is (and every
+    FLUSH_EVERY stages, to keep few pending), so a stage's time is the device stream's
+    time from its start to its end (its kernels and any gap while the host prepares
+    them), not that of the next host synchronisation."""
 
-    def __init__(self, sync=None):
-        self.total = {}
-        self.sync = sync
+    FLUSH_EVERY = 512
+
+    def __init__(self, cuda=None):
+        self._total = {}
+        self.cuda = cuda
+        self._pending = []
+
+    @property
+    def total(self) -> dict:
+        self._flush()
+        return self._total
+
+    def _flush(self):
+        if not self._pending:
+            return
+        self._pending[-1][2].synchronize()
+        for name, ev0, ev1 in self._pending:
+            ms = self.cuda.get_elapsed_time(ev0, ev1)
+            self._total[name] = self._total.get(name, 0.0) + 1e-3 * ms
+        self._pending = []
 
     @contextmanager
-    def __call__(self, name):
-        if self.sync:
-            self.sync()
+    def __call__(self, name, wall=False):
+        """Time the block as stage ``name`` (``wall``: host wall time even on a device)."""
+        if self.cuda is not None and not wall:
+            ev0 = self.cuda.Event()
+            ev0.record()
+            try:
+                yield
+            finally:
+                ev1 = self.cuda.Event()
+                ev1.record()
+                self._pending.append((name, ev0, ev1))
+                if len(self._pending) >= self.FLUSH_EVERY:
+                    self._flush()
+            return
+        sync = self.cuda.Device().synchronize if self.cuda is not None else (lambda: None)
+        sync()  # a wall time on a device: its work finished at both ends
         t0 = time.perf_counter()
         try:
             yield
         finally:
-            if self.sync:
-                self.sync()
-            self.total[name] = self.total.get(name, 0.0) + time.perf_counter() - t0
+            sync()
+            self._total[name] = self._total.get(name, 0.0) + time.perf_counter() - t0
 
 
 class Simulation:
@@ -126,7 +158,7 @@ class Simulation:
         self.backend = make_backend(backend, self.kernel, cfg)
         self._mood_init()
         if getattr(self.backend, "xp", np) is not np:
-            self.timers.sync = self.backend.xp.cuda.Device().synchronize
+            self.timers.cuda = self.backend.xp.cuda  # device time per stage (events)
         # a device backend without mood: the state and rhs checks and the time step
         # limits of an evaluation are read back in one transfer (_device_tail), and the
         # next search radius's H_a statistics with them (self._h_local)
@@ -154,7 +186,7 @@ class Simulation:
         self.n_total = int(self.comm.allreduce(ps.n_owned))
         self.all_fluid = self.n_fluid == self.n_total  # no frozen particle on any rank
         if restart is None:
-            with self.timers("setup"):
+            with self.timers("setup", wall=True):
                 self.evaluate(migrate=True)
                 if self.mood_on:  # a priori marks of the initial state (a shock): base pass from step 1 on
                     self._mood_carry_f = self._mood_global(self._mood_apriori())

@@ -469,10 +469,29 @@ def _mem_info():
     return total, total
 
 
+class _Event:
+    """A CUDA event: the host time of its record() (the simulation's stream is the host)."""
+
+    def __init__(self, *a, **k):
+        self.t = None
+
+    def record(self, stream=None):
+        import time
+        self.t = time.perf_counter()
+
+    def synchronize(self):
+        return None
+
+
+def _elapsed_ms(start, end):
+    return 1e3 * (end.t - start.t)
+
+
 _runtime = types.SimpleNamespace(getDeviceCount=lambda: 1, memGetInfo=_mem_info,
                                  deviceSynchronize=lambda: None)
 cuda = types.SimpleNamespace(is_available=lambda: True, Device=_Device, runtime=_runtime,
-                             get_device_id=lambda: 0)
+                             get_device_id=lambda: 0, Event=_Event,
+                             get_elapsed_time=_elapsed_ms)
 
 _OWN = {"ndarray", "asnumpy", "asarray", "array", "ascontiguousarray", "argsort",
         "RawModule", "RawKernel", "cuda", "install", "STANDINS"}

@@ -7,7 +7,7 @@ GPU neighbour lists, KD and DF, and fixed H at the same neighbour number), one t
 Each variant is one ``python -m psph.run sphere --backend gpu`` (its own process, the
 same command line but the --set options of the variant); the table reads each run's
 summary.json: steps, loop wall time (snapshots and set-up excluded), particle updates
-per second, and per step the device-synchronised stage times (tools/NOTES.md).
+per second, and per step the device time of each stage (CUDA events; tools/NOTES.md).
 """
 from __future__ import annotations
 
