@@ -45,8 +45,27 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="/tmp/bench_adaptive")
     ap.add_argument("--backend", default="gpu", help="gpu (default) or cpu (to try the tool)")
     ap.add_argument("--json", help="write the rows here too")
+    ap.add_argument("--ceiling", action="store_true",
+                    help="also time the bare pair-loop ceiling (tools/bench_ceiling.py) at the "
+                         "same N and kernel (float64, and mixed if a variant is mixed) and "
+                         "print each variant's fraction of it")
     a = ap.parse_args(argv)
     rows = []
+    ceiling = {}
+    if a.ceiling:
+        dtypes = ["float64"] + (["mixed"] if any("mixed" in v for v in a.variants) else [])
+        for dt in dtypes:
+            cmd = [sys.executable, str(Path(__file__).with_name("bench_ceiling.py")), "--n",
+                   str(int(a.n)), "--kernel", a.kernel, "--h-over-dx", str(a.h_over_dx),
+                   "--dtype", dt]
+            print("+", " ".join(cmd), flush=True)
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            line = next((ln for ln in r.stdout.splitlines() if ln.startswith("{")), None)
+            if r.returncode != 0 or line is None:
+                print(r.stdout[-2000:], r.stderr[-2000:])
+                continue
+            ceiling[dt] = json.loads(line)
+            print(line, flush=True)
     for name in a.variants:
         opts = {"n_particles": str(int(a.n)), "kernel": a.kernel, "t_end": str(a.t_end),
                 "n_ngb": str(a.ngb), "h_over_dx": str(a.h_over_dx), "progress": "false",
@@ -76,20 +95,27 @@ def main(argv=None) -> int:
                "step_ms": 1e3 * s["wall_s"] / steps}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    print(f"\n| variant | N | steps | ngb | updates/s | step ms | "
+    for dt, c in ceiling.items():
+        print(f"\nceiling ({dt}, {c['kernel']}, {c['ngb']} neighbours, {c['n']} interior "
+              f"particles): density {c['density_ms']:.2f} ms + force {c['force_ms']:.2f} ms "
+              f"= {c['updates_per_s']:.3g} updates/s")
+    print(f"\n| variant | N | steps | ngb | updates/s | of ceiling | step ms | "
           + " | ".join(STAGES) + " |")
-    print("|---|---|---|---|---|---|" + "---|" * len(STAGES))
+    print("|---|---|---|---|---|---|---|" + "---|" * len(STAGES))
     for r in rows:
         if "n" not in r:
             print(f"| {r['variant']} | FAILED {r['failed']} |")
             continue
         ms = r["ms_per_step"]
         ngb = f"{r['ngb_mean']:.1f}" if r["ngb_mean"] else "-"
+        c = ceiling.get("mixed" if "mixed" in r["variant"] else "float64")
+        frac = f"{r['updates_per_s'] / c['updates_per_s']:.2f}" if c else "-"
+        r["of_ceiling"] = None if c is None else r["updates_per_s"] / c["updates_per_s"]
         print(f"| {r['variant']} | {r['n']} | {r['steps']} | {ngb} | {r['updates_per_s']:.3g} "
-              f"| {r['step_ms']:.1f} | " + " | ".join(f"{ms.get(k, 0):.1f}" for k in STAGES)
+              f"| {frac} | {r['step_ms']:.1f} | " + " | ".join(f"{ms.get(k, 0):.1f}" for k in STAGES)
               + " |" + (f" failed: {r['failed'][:60]}" if r.get("failed") else ""))
     if a.json:
-        Path(a.json).write_text(json.dumps(rows, indent=1))
+        Path(a.json).write_text(json.dumps({"variants": rows, "ceiling": ceiling}, indent=1))
     return 0
 
 
