@@ -19,7 +19,8 @@ rc=$?; [ $rc -ne 0 ] && { echo "serial tests failed (pytest exit $rc)"; status=1
 echo "== GPU tests on the CPU (tests/cudasim.py: the CUDA sources through g++, no device)"
 # the CUDA kernels' logic and launch arguments; not the device's speed, memory or races
 command -v g++ >/dev/null || { APT_TAG=test . scripts/apt.sh; apt_install g++; }
-PSPH_CUDA_SIM=1 $PY -m pytest -q --color=no -p no:cacheprovider tests/test_gpu.py tests/test_gpu_driver.py
+PSPH_CUDA_SIM=1 $PY -m pytest -q --color=no -p no:cacheprovider tests/test_gpu.py tests/test_gpu_driver.py \
+    tests/test_bench_ceiling.py tests/test_gpu_tools.py
 rc=$?; [ $rc -ne 0 ] && { echo "simulated GPU tests failed (pytest exit $rc)"; status=1; }
 
 echo "== MPI tests, 2 ranks (h5py MPI: $($PY -c 'import h5py; print(h5py.get_config().mpi)'))"

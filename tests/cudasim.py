@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 VERSION = "2"  # part of the cache key: bump when the header or launchers change
+__version__ = "simulated (tests/cudasim.py)"
 CACHE = Path(os.environ.get("PSPH_CUDA_SIM_CACHE",
                             Path(tempfile.gettempdir()) / f"psph_cudasim_{os.getuid()}"))
 
@@ -444,6 +445,71 @@ class RawModule:
         return self._fns[name]
 
 
+_CTYPE = {"float64": "double", "float32": "float", "int64": "long long", "int32": "int",
+          "uint8": "unsigned char", "int8": "signed char", "bool": "bool"}
+
+
+class ElementwiseKernel:
+    """cupy.ElementwiseKernel for arrays of one size and scalars (no broadcasting of
+    arrays of other shapes): ``operation`` runs once per element ``i``, each array
+    parameter bound to its element i."""
+
+    def __init__(self, in_params, out_params, operation, name="kernel", **kw):
+        def parse(text):
+            return [tuple(p.split()) for p in text.split(",") if p.strip()]
+        self.ins, self.outs = parse(in_params), parse(out_params)
+        self.operation, self.name = operation, name
+        self._mods = {}
+
+    def __call__(self, *args, **kw):
+        params = self.ins + self.outs
+        if len(args) != len(params):
+            raise TypeError(f"{self.name}: {len(args)} arguments, takes {len(params)}")
+        is_arr = tuple(isinstance(a, np.ndarray) for a in args)
+        sizes = {a.size for a, arr in zip(args, is_arr) if arr}
+        if len(sizes) != 1:
+            raise ValueError(f"{self.name}: arrays of sizes {sorted(sizes)} (the simulation "
+                             "takes one size)")
+        n = sizes.pop()
+        if is_arr not in self._mods:
+            decl, bind = [], []
+            for k, ((ty, nm), arr) in enumerate(zip(params, is_arr)):
+                ct = _CTYPE[ty]
+                out = k >= len(self.ins)
+                if arr:
+                    decl.append(f"{'' if out else 'const '}{ct}* {nm}_p")
+                    bind.append(f"{'' if out else 'const '}{ct}& {nm} = {nm}_p[i];")
+                else:
+                    decl.append(f"{ct} {nm}")
+            src = (f'extern "C" __global__ void {self.name}(long long n, {", ".join(decl)})\n'
+                   "{\n    const long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x;\n"
+                   "    if (i >= n) return;\n    " + "\n    ".join(bind)
+                   + f"\n    {self.operation};\n}}\n")
+            self._mods[is_arr] = RawModule(code=src).get_function(self.name)
+        conv = [a if arr else np.dtype(ty).type(a) for a, arr, (ty, _) in zip(args, is_arr, params)]
+        self._mods[is_arr](((n + 127) // 128,), (128,), (np.int64(n), *conv))
+
+
+class _Pool:
+    """The memory pool's interface (no pool: host memory); total_bytes reports 0."""
+
+    def total_bytes(self):
+        return 0
+
+    def used_bytes(self):
+        return 0
+
+    def free_all_blocks(self):
+        return None
+
+
+_POOL = _Pool()
+
+
+def get_default_memory_pool():
+    return _POOL
+
+
 # -- cupy.cuda ------------------------------------------------------------------------
 class _Device:
     compute_capability = "90"
@@ -487,14 +553,19 @@ def _elapsed_ms(start, end):
     return 1e3 * (end.t - start.t)
 
 
+def _props(i=0):
+    return {"name": b"simulated GPU (tests/cudasim.py)", "multiProcessorCount": os.cpu_count(),
+            "totalGlobalMem": _mem_info()[1], "major": 9, "minor": 0}
+
+
 _runtime = types.SimpleNamespace(getDeviceCount=lambda: 1, memGetInfo=_mem_info,
-                                 deviceSynchronize=lambda: None)
+                                 deviceSynchronize=lambda: None, getDeviceProperties=_props)
+_memory = types.SimpleNamespace(OutOfMemoryError=type("OutOfMemoryError", (MemoryError,), {}))
 cuda = types.SimpleNamespace(is_available=lambda: True, Device=_Device, runtime=_runtime,
+                             memory=_memory,
                              get_device_id=lambda: 0, Event=_Event,
                              get_elapsed_time=_elapsed_ms)
 
-_OWN = {"ndarray", "asnumpy", "asarray", "array", "ascontiguousarray", "argsort",
-        "RawModule", "RawKernel", "cuda", "install", "STANDINS"}
 
 
 def __getattr__(name):

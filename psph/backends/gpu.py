@@ -568,12 +568,15 @@ class GPUBackend:
         HZ = cp.empty((g.n if self.adaptive else 1, 4), self.real)  # H, zeta, 1/H, nf
         AS = cp.empty(g.n if self.av_switch else 1, self.real)
         f64 = cp.float64
+        none = cp.zeros(1)  # H, zeta, av_s are read only where used (ADAPTIVE, AV_SWITCH)
+        Hs = self._dev(ps.H, f64) if self.adaptive else none
+        zs = self._dev(ps.zeta, f64) if self.adaptive else none
+        ss = self._dev(ps.av_s, f64) if self.av_switch else none
         self._launch("rhs", "gather_rhs", g.n, np.int64(g.n), g.order,
                      self._dev(ps.x, f64), self._dev(ps.v, f64), self._dev(ps.m, f64),
                      self._dev(ps.e, f64), self._dev(ps.rho, f64), self._dev(ps.p, f64),
-                     self._dev(ps.c, f64), self._dev(ps.H, f64), self._dev(ps.zeta, f64),
-                     self._dev(ps.av_s, f64), *self._xmin3(), self._r(self.sigma), P, V, T,
-                     HZ, AS)
+                     self._dev(ps.c, f64), Hs, zs, ss, *self._xmin3(), self._r(self.sigma),
+                     P, V, T, HZ, AS)
         return P, V, T, HZ, AS
 
     def rhs(self, ps) -> dict:
@@ -637,7 +640,7 @@ class GPUBackend:
         cand = cp.zeros(g.n_owned, cp.int32)
         self._launch("density", "count_neighbours", g.n, np.int64(g.n), np.int64(g.n_owned),
                      g.order, P, g.scell, g.ranges, self._r(self.H),
-                     self._dev(ps.H, cp.float64), nb, cand)
+                     self._dev(ps.H, cp.float64) if self.adaptive else cp.zeros(1), nb, cand)
         return nb, cand
 
     def neighbour_counts(self, ps):
