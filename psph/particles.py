@@ -110,9 +110,14 @@ class ParticleSet:
         return getattr(self, name)[: self.n_owned]
 
     def drop_halos(self) -> None:
-        """Truncate every field to the owned particles."""
+        """Truncate every field to the owned particles: views of the leading rows (still
+        C-contiguous; the halo rows are freed when append_halos makes new arrays), no
+        copy, and nothing at all without halos (on a GPU the copies were a pass over
+        every field each step)."""
+        if self.n == self.n_owned:
+            return
         for name in FIELDS:
-            setattr(self, name, getattr(self, name)[: self.n_owned].copy())
+            setattr(self, name, getattr(self, name)[: self.n_owned])
 
     def append_halos(self, halo: dict) -> None:
         """Append halo copies (a dict of field arrays, all fields present) after the

@@ -225,6 +225,10 @@ class ndarray(np.ndarray):
     host reads passes through :data:`HOST_READS` (``get``, ``float()``, ``int()``,
     ``bool()``, ``item``, ``tolist``): what a real device makes a synchronisation."""
 
+    def __array_finalize__(self, obj):
+        if self.base is None:  # a new buffer (not a view): device memory
+            _track(self)
+
     def __array_wrap__(self, arr, context=None, return_scalar=False):
         return np.ndarray.__array_wrap__(self, arr, context, False)
 
@@ -294,8 +298,31 @@ def _host_read(name):
     HOST_READS.append((name, site))
 
 
+#: bytes of the live simulated device arrays now and at most (reset_peak() sets the
+#: peak to now): the device memory a run would hold, without CuPy's pool rounding
+MEMORY = {"live": 0, "peak": 0}
+
+
+def _free(nbytes):
+    MEMORY["live"] -= nbytes
+
+
+def _track(arr):
+    import weakref
+    n = int(arr.nbytes)
+    MEMORY["live"] += n
+    MEMORY["peak"] = max(MEMORY["peak"], MEMORY["live"])
+    weakref.finalize(arr, _free, n)
+
+
+def reset_peak():
+    MEMORY["peak"] = MEMORY["live"]
+
+
 def _dev(x):
     if isinstance(x, np.ndarray) and not isinstance(x, ndarray):
+        if x.base is None:
+            _track(x)  # a host buffer that becomes a device array
         return x.view(ndarray)
     if isinstance(x, tuple):
         return tuple(_dev(v) for v in x)
@@ -323,23 +350,24 @@ def asarray(a, dtype=None, order=None):
     """As CuPy's: a device array is kept (unless dtype or order need a copy), host data
     is copied (never a view of host memory: the host copy must not alias)."""
     if isinstance(a, ndarray):
-        return np.asarray(a, dtype=dtype, order=order).view(ndarray)
-    return np.array(a, dtype=dtype, order=order or "K", copy=True).view(ndarray)
+        return _dev(np.asarray(a, dtype=dtype, order=order))
+    return _dev(np.array(a, dtype=dtype, order=order or "K", copy=True))
 
 
 def array(a, dtype=None, copy=True, order="K", ndmin=0):
-    return np.array(a, dtype=dtype, copy=copy or not isinstance(a, ndarray), order=order,
-                    ndmin=ndmin).view(ndarray)
+    out = np.array(a, dtype=dtype, copy=copy or not isinstance(a, ndarray), order=order,
+                   ndmin=ndmin)
+    return out if isinstance(out, ndarray) else _dev(out)
 
 
 def ascontiguousarray(a, dtype=None):
     if isinstance(a, ndarray):
-        return np.ascontiguousarray(a, dtype=dtype).view(ndarray)
-    return np.array(a, dtype=dtype, order="C", copy=True).view(ndarray)
+        return _dev(np.ascontiguousarray(a, dtype=dtype))
+    return _dev(np.array(a, dtype=dtype, order="C", copy=True))
 
 
 def argsort(a, axis=-1, kind=None):
-    return np.argsort(np.asarray(a), axis=axis, kind="stable").view(ndarray)
+    return _dev(np.argsort(np.asarray(a), axis=axis, kind="stable"))
 
 
 # -- kernels ----------------------------------------------------------------------------
