@@ -519,16 +519,17 @@ class ElementwiseKernel:
 
 
 class _Pool:
-    """The memory pool's interface (no pool: host memory); total_bytes reports 0."""
+    """The memory pool's interface: used_bytes the live simulated device bytes,
+    total_bytes their peak (a pool keeps freed blocks), free_all_blocks resets it."""
 
     def total_bytes(self):
-        return 0
+        return MEMORY["peak"]
 
     def used_bytes(self):
-        return 0
+        return MEMORY["live"]
 
     def free_all_blocks(self):
-        return None
+        reset_peak()
 
 
 _POOL = _Pool()

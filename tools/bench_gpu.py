@@ -266,6 +266,12 @@ def main(argv=None):
     ap.add_argument("--max-sizes", type=float, nargs="*",
                     default=[32e6, 64e6, 100e6, 128e6, 160e6, 200e6, 256e6])
     ap.add_argument("--no-max", action="store_true", help="skip the largest-N search")
+    ap.add_argument("--max-dtype", default="float64", choices=("float64", "float32", "mixed"),
+                    help="float type of the largest-N search (float32: records of 48 instead "
+                         "of 96 B per particle)")
+    ap.add_argument("--max-nsub", type=int, default=None,
+                    help="cells per H of the largest-N search (default: the fastest variant's; "
+                         "1 keeps the cell ranges at ~4 instead of ~84 B per particle)")
     ap.add_argument("--scheme", default="DF", choices=("DF", "KD"))
     ap.add_argument("--kernel", default="C4O4")
     ap.add_argument("--nsub", type=int, nargs="*", default=[2, 1],
@@ -340,8 +346,8 @@ def main(argv=None):
                       f"--time-budget {args.time_budget:.0f} s", flush=True)
                 break
             try:
-                largest = run(n, "float64", nsub, compact, maxrreg, args.scheme,
-                              max(2, args.repeats // 2))
+                largest = run(n, args.max_dtype, args.max_nsub or nsub, compact, maxrreg,
+                              args.scheme, max(2, args.repeats // 2))
             except Exception as exc:  # noqa: BLE001 -- stop at the first out-of-memory
                 if not is_oom(exc, cp):
                     raise
