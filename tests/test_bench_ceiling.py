@@ -10,9 +10,28 @@ import pytest
 
 from psph.backends import gpu_available
 
-pytestmark = [pytest.mark.gpu,
-              pytest.mark.skipif(not gpu_available(), reason="needs CuPy and a CUDA device")]
+needs_gpu = [pytest.mark.gpu,
+             pytest.mark.skipif(not gpu_available(), reason="needs CuPy and a CUDA device")]
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32", "mixed"])
+def test_ceiling_source_compiles(dtype):
+    """tools/ceiling.cu compiles with NVRTC (no device needed; skipped without NVRTC,
+    failed where CI is set, as tests/test_gpu.py's compile tests)."""
+    import os
+    import bench_ceiling as bc
+    from psph.backends import gpu
+    from psph.kernels import get_kernel
+    try:
+        gpu.nvrtc_version()
+    except Exception as exc:  # noqa: BLE001
+        if os.environ.get("CI"):
+            pytest.fail(f"NVRTC not usable: {exc}")
+        pytest.skip(f"NVRTC not usable: {exc}")
+    src = (gpu._prefix(3, 2, dtype, get_kernel("C6O4", 3), True, True, av_kernel="base")
+           + gpu._inline_common(bc.SOURCE.read_text()))
+    gpu._nvrtc_compile(src, "ceiling.cu", gpu.nvrtc_options(True) + ("--gpu-architecture=sm_90",))
 
 
 def test_offsets_count_the_lattice_shells():
@@ -22,6 +41,8 @@ def test_offsets_count_the_lattice_shells():
 
 
 @pytest.mark.parametrize("kernel", ["C2O2", "C4O4"])
+@needs_gpu[0]
+@needs_gpu[1]
 def test_ceiling_loops_are_psph_density_and_kd_rhs(kernel):
     import cupy
     import bench_ceiling as bc

@@ -10,13 +10,29 @@ struct Off {
     int x, y, z;
 };
 
-__device__ __forceinline__ i64 lattice_index(i64 t, int n, int w, int m, int& ix, int& iy,
-                                             int& iz)
+template <bool SELF, typename Body>
+__device__ __forceinline__ i64 for_each_offset(i64 t, int n, int w, const Vec4* __restrict__ P,
+                                              const Off* __restrict__ offs, int noff,
+                                              preal H2, Body body)
 {
-    ix = w + (int)(t % m);
-    iy = DIM > 1 ? w + (int)((t / m) % m) : 0;
-    iz = DIM > 2 ? w + (int)(t / ((i64)m * m)) : 0;
-    return ix + (i64)n * (iy + (i64)n * iz);
+    // interior particle t (lattice order, x fastest) -> its lattice index a; body(b, pb,
+    // r_ab, r^2) for every offset b within H (SELF: r = 0, the particle itself, too)
+    const int m = n - 2 * w;
+    const int ix = w + (int)(t % m);
+    const int iy = DIM > 1 ? w + (int)((t / m) % m) : 0;
+    const int iz = DIM > 2 ? w + (int)(t / ((i64)m * m)) : 0;
+    const i64 a = ix + (i64)n * (iy + (i64)n * iz);
+    const Vec4 pa = P[a];
+    for (int k = 0; k < noff; ++k) {
+        const Off o = offs[k];
+        const i64 b = (ix + o.x) + (i64)n * ((iy + o.y) + (i64)n * (iz + o.z));
+        const Vec4 pb = P[b];
+        preal dx0, dx1, dx2;
+        const preal r2 = pair_r2(pa, pb, dx0, dx1, dx2);
+        if (SELF ? r2 < H2 : (r2 < H2 && r2 != PR(0.0)))
+            body(b, pb, dx0, dx1, dx2, r2);
+    }
+    return a;
 }
 
 extern "C" __global__ void ceiling_density(i64 n_in, int n, int w, const Vec4* __restrict__ P,
@@ -26,22 +42,12 @@ extern "C" __global__ void ceiling_density(i64 n_in, int n, int w, const Vec4* _
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     if (t >= n_in)
         return;
-    int ix, iy, iz;
-    const int m = n - 2 * w;
-    const i64 a = lattice_index(t, n, w, m, ix, iy, iz);
-    const Vec4 pa = P[a];
-    const preal H2 = PR(H * H);
     const preal inv_H = PR(R(1.0) / H);
     real sum = R(0.0);
-    for (int k = 0; k < noff; ++k) {
-        const Off o = offs[k];
-        const i64 b = (ix + o.x) + (i64)n * ((iy + o.y) + (i64)n * (iz + o.z));
-        const Vec4 pb = P[b];
-        preal dx0, dx1, dx2;
-        const preal r2 = pair_r2(pa, pb, dx0, dx1, dx2);
-        if (r2 < H2)
+    const i64 a = for_each_offset<true>(t, n, w, P, offs, noff, PR(H * H),
+        [&](i64 b, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
             sum += PR(pb.w) * kernel_w(psqrt(r2) * inv_H);
-    }
+        });
     rho[a] = (double)(sum * normw);
 }
 
@@ -57,58 +63,51 @@ extern "C" __global__ void ceiling_force(i64 n_in, int n, int w, const Vec4* __r
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     if (t >= n_in)
         return;
-    int ix, iy, iz;
-    const int m = n - 2 * w;
-    const i64 a = lattice_index(t, n, w, m, ix, iy, iz);
-    const preal H2 = PR(H * H);
     const preal inv_H = PR(R(1.0) / H);
-    const Vec4 pa = P[a], va = V[a], ta = T[a];
+    const int m = n - 2 * w;   // the particle's own records (for_each_offset's a)
+    const i64 a0 = (w + t % m) + (i64)n * ((DIM > 1 ? w + (t / m) % m : 0)
+                                           + (i64)n * (DIM > 2 ? w + t / ((i64)m * m) : 0));
+    const Vec4 va = V[a0], ta = T[a0];
     const real pa_rho2 = ta.w;
     const preal pa_rho2_p = PR(pa_rho2);
     const preal normf_p = PR(normf), alpha_p = PR(alpha), beta_p = PR(beta), eps_p = PR(eps);
     const preal alpha_tc_p = PR(alpha_tc), rho_a = PR(ta.x), c_a = PR(ta.z);
     real acc0 = R(0.0), acc1 = R(0.0), acc2 = R(0.0), work_p = R(0.0), heat = R(0.0);
     real vmax = ta.z;
-    for (int k = 0; k < noff; ++k) {
-        const Off o = offs[k];
-        const i64 b = (ix + o.x) + (i64)n * ((iy + o.y) + (i64)n * (iz + o.z));
-        const Vec4 pb = P[b];
-        preal dx0, dx1, dx2;
-        const preal r2 = pair_r2(pa, pb, dx0, dx1, dx2);
-        if (!(r2 < H2 && r2 != PR(0.0)))
-            continue;
-        const Vec4 vb = V[b];
-        const Vec4 tb = T[b];
-        const preal mb = PR(pb.w);
-        const preal rho_b = PR(tb.x), c_b = PR(tb.z), pb_rho2 = PR(tb.w);
-        const preal vr = pair_vr(va, vb, dx0, dx1, dx2);
-        const preal r = psqrt(r2);
-        const preal f = kernel_f(r * inv_H) * normf_p;
-        const preal rhobar = PR(0.5) * (rho_a + rho_b);
-        preal pi_ab = PR(0.0);
+    const i64 a = for_each_offset<false>(t, n, w, P, offs, noff, PR(H * H),
+        [&](i64 b, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
+            const Vec4 vb = V[b];
+            const Vec4 tb = T[b];
+            const preal mb = PR(pb.w);
+            const preal rho_b = PR(tb.x), c_b = PR(tb.z), pb_rho2 = PR(tb.w);
+            const preal vr = pair_vr(va, vb, dx0, dx1, dx2);
+            const preal r = psqrt(r2);
+            const preal f = kernel_f(r * inv_H) * normf_p;
+            const preal rhobar = PR(0.5) * (rho_a + rho_b);
+            preal pi_ab = PR(0.0);
 #if USE_AV
-        pi_ab = viscosity_pi(vr, r2, PR(H), eps_p, alpha_p, beta_p, PR(0.5) * (c_a + c_b),
-                             rhobar);
+            pi_ab = viscosity_pi(vr, r2, PR(H), eps_p, alpha_p, beta_p, PR(0.5) * (c_a + c_b),
+                                 rhobar);
 #endif
 #if OWN_AV
-        const preal fa = kernel_f_av(r * inv_H) * normf_p;
+            const preal fa = kernel_f_av(r * inv_H) * normf_p;
 #else
-        const preal fa = f;
+            const preal fa = f;
 #endif
-        const preal coef = mb * ((pa_rho2_p + pb_rho2) * f + pi_ab * fa);
-        acc0 -= coef * dx0;
-        acc1 -= coef * dx1;
-        acc2 -= coef * dx2;
-        work_p += mb * vr * f;
-        preal h = PR(0.5) * pi_ab * vr * fa;
+            const preal coef = mb * ((pa_rho2_p + pb_rho2) * f + pi_ab * fa);
+            acc0 -= coef * dx0;
+            acc1 -= coef * dx1;
+            acc2 -= coef * dx2;
+            work_p += mb * vr * f;
+            preal h = PR(0.5) * pi_ab * vr * fa;
 #if USE_AC
-        h += conductivity_theta(alpha_tc_p, ta.y, tb.y, va.w, vb.w, rhobar) * fa * r;
+            h += conductivity_theta(alpha_tc_p, ta.y, tb.y, va.w, vb.w, rhobar) * fa * r;
 #endif
-        heat += mb * h;
-        const preal wv = c_a + c_b - PR(3.0) * pmin(PR(0.0), vr / r);
-        if (wv > vmax)
-            vmax = wv;
-    }
+            heat += mb * h;
+            const preal wv = c_a + c_b - PR(3.0) * pmin(PR(0.0), vr / r);
+            if (wv > vmax)
+                vmax = wv;
+        });
     dv[a * DIM] = (double)acc0;
     if (DIM > 1)
         dv[a * DIM + (DIM > 1 ? 1 : 0)] = (double)acc1;
