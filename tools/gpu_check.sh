@@ -105,13 +105,13 @@ def walk(obj, key=""):
 
 def max_rel(report_path):
     """(float64, float32, mixed) maxima over a JSON report; '_plain' fields (DF before
-    the S_a normalisation, see tests/test_gpu.py) and absolute restart differences left
-    out."""
+    the S_a normalisation, see tests/test_gpu.py), absolute restart differences and the
+    simulated host-read counts left out."""
     if not report_path.exists():
         return None, None, None
     best = {"float64": None, "float32": None, "mixed": None}
     for k, v in walk(json.loads(report_path.read_text())):
-        if k.endswith("_plain") or "max_abs_diff" in k:
+        if k.endswith("_plain") or "max_abs_diff" in k or "host reads" in k:
             continue
         kind = "float32" if "float32" in k else "mixed" if "mixed" in k else "float64"
         best[kind] = v if best[kind] is None else max(best[kind], v)
