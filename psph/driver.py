@@ -162,7 +162,9 @@ class Simulation:
         # a device backend without mood: the state and rhs checks and the time step
         # limits of an evaluation are read back in one transfer (_device_tail), and the
         # next search radius's H_a statistics with them (self._h_local)
-        self.device_checks = getattr(self.backend, "xp", np) is not np and not self.mood_on
+        # (agreed by all ranks: the two paths order their collectives differently)
+        self.device_checks = bool(self.comm.allreduce(
+            int(getattr(self.backend, "xp", np) is not np and not self.mood_on), "min"))
         self._h_local = None
         lo, hi, periodic = scene.box()
         self.domain = Domain(self.comm, scene.dim, lo, hi, periodic, cfg.H)
@@ -255,7 +257,6 @@ class Simulation:
         else:
             H = self.ps.H[:n]
             hmax_l, hsum_l, n_l = (float(H.max()) if n else 0.0), (float(H.sum()) if n else 0.0), n
-        # (the global values do not change when particles migrate between ranks)
         hmax = self.comm.allreduce(hmax_l, "max")
         hmean = self.comm.allreduce(hsum_l) / max(self.comm.allreduce(int(n_l)), 1)
         if not hmax > 0:
@@ -441,9 +442,7 @@ class Simulation:
     def _check_state(self):
         if self._mood_mask is not None:
             self._mood_density()
-        ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
-        rho, p = ps.rho[:n], ps.p[:n]
-        bad = xp.flatnonzero(self._bad_state())
+        bad = self.ps.xp.flatnonzero(self._bad_state())
         self._fail(bad, self._what_state)
 
     def _bad_state(self):
@@ -506,7 +505,9 @@ class Simulation:
         the device and read back in ONE transfer; a failure's index search runs only
         where a count is not 0. The same checks, messages and time step as the host
         path (which checks the state before the rhs; here the rhs of a bad state is
-        formed, then the state's failure is raised first)."""
+        formed, then the state's failure is raised first: a snap_failed.h5 of a state
+        failure holds that rhs in dv, de, where the host path's holds the previous
+        evaluation's)."""
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         bad_state = self._bad_state()
         fluid = ps.kind[:n] == FLUID
@@ -522,7 +523,8 @@ class Simulation:
             ok &= ~fluid | keep
         terms = self._dt_terms(diag)
         keys = sorted(terms)
-        h_stats = [ps.H[:n].max(), ps.H[:n].sum()] if (self.adaptive and n) else []
+        h_stats = ([ps.H[:n].max(), ps.H[:n].sum()]
+                   if (self.adaptive and n and self.comm.size == 1) else [])
         vals = ([bad_state.sum(dtype=np.int64), (~ok).sum(dtype=np.int64), n_fb, n_fluid]
                 + [terms[k] for k in keys] + h_stats)
         got = to_host(xp.stack([xp.asarray(v, dtype=np.float64) for v in vals])).tolist()
@@ -531,7 +533,9 @@ class Simulation:
             self.fallback_count += int(got[2])
             self.fluid_evals += int(got[3])
         self._fail_n(int(got[1]), lambda: xp.flatnonzero(~ok), self._what_rhs(S))
-        if self.adaptive:
+        if self.adaptive and self.comm.size == 1:
+            # (one rank only: under MPI the next migration reorders the sum's terms, and
+            # the host path sums after it; the max would be exact, the float sum is not)
             self._h_local = (got[-2], got[-1], n) if n else (0.0, 0.0, 0)
         self.dt_next = self._dt_from(dict(zip(keys, got[4:4 + len(keys)])))
 

@@ -232,6 +232,19 @@ class ndarray(np.ndarray):
     def __array_wrap__(self, arr, context=None, return_scalar=False):
         return np.ndarray.__array_wrap__(self, arr, context, False)
 
+    def __array_ufunc__(self, ufunc, method, *inputs, **kw):
+        # as CuPy: a host array (ndim > 0) with a device array is an error; results are
+        # device arrays, 0-d for reductions
+        outs = kw.get("out", ())
+        _refuse_host(ufunc.__name__, inputs + tuple(outs))
+        args = [np.asarray(a) if isinstance(a, ndarray) else a for a in inputs]
+        if outs:
+            kw["out"] = tuple(np.asarray(o) if isinstance(o, ndarray) else o for o in outs)
+        res = getattr(ufunc, method)(*args, **kw)
+        if outs:
+            return outs[0] if len(outs) == 1 else outs
+        return _dev(res)
+
     def __getitem__(self, key):
         if _has_mask(key):  # a boolean-mask index: its size is read back (CuPy syncs)
             _host_read("mask index")
@@ -319,7 +332,19 @@ def reset_peak():
     MEMORY["peak"] = MEMORY["live"]
 
 
+def _refuse_host(what, args):
+    """CuPy refuses host numpy arrays (ndim > 0) where device arrays are expected."""
+    for a in args:
+        if isinstance(a, (list, tuple)):
+            _refuse_host(what, a)
+        elif isinstance(a, np.ndarray) and not isinstance(a, ndarray) and a.ndim > 0:
+            raise TypeError(f"cudasim: {what} got a host numpy array where CuPy needs a "
+                            "device array (cupy.asarray it first)")
+
+
 def _dev(x):
+    if isinstance(x, np.generic):  # CuPy gives 0-d device arrays, not host scalars
+        return np.asarray(x).view(ndarray)
     if isinstance(x, np.ndarray) and not isinstance(x, ndarray):
         if x.base is None:
             _track(x)  # a host buffer that becomes a device array
@@ -335,6 +360,7 @@ def _wrap(fn):
     sized = getattr(fn, "__name__", "") in _SIZED
 
     def wrapped(*args, **kw):
+        _refuse_host(f"cupy.{fn.__name__}", args)
         if sized:
             _host_read(fn.__name__)
         return _dev(fn(*args, **kw))

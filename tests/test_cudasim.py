@@ -81,3 +81,23 @@ def test_host_data_is_copied_to_the_device():
     d[:] = 1.0
     assert (h == 0).all() and isinstance(d, cudasim.ndarray)
     assert cudasim.asarray(d) is not None and np.shares_memory(cudasim.asarray(d), d)
+
+
+def test_host_and_device_arrays_do_not_mix():
+    """As CuPy: a host numpy array where a device array is needed is an error (so a
+    psph path that mixes them fails on the simulation as on a GPU); reductions give 0-d
+    device arrays, whose float() is a host read."""
+    d, h = cudasim.zeros(3), np.zeros(3)
+    with pytest.raises(TypeError, match="host numpy array"):
+        d + h
+    with pytest.raises(TypeError, match="host numpy array"):
+        cudasim.concatenate([d, h])
+    s = d.sum()
+    assert isinstance(s, cudasim.ndarray) and s.ndim == 0
+    cudasim.HOST_READS = []
+    try:
+        float(s)
+        assert [w for w, _ in cudasim.HOST_READS] == ["float"]
+    finally:
+        cudasim.HOST_READS = None
+    assert isinstance(cudasim.count_nonzero(d), cudasim.ndarray)
