@@ -3,8 +3,9 @@
 # the largest relative difference GPU vs CPU measured in float64, float32 and mixed):
 #   unit     tests/test_gpu.py: NVRTC compiles every specialisation; single evaluations
 #            (density, EOS, KD/DF right-hand sides) against numba, every kernel/dim;
-#            tests/test_bench_ceiling.py (the ceiling loops are psph's), test_gpu_tools.py
-#            (the GPU benchmarks run, tiny sizes)
+#            tests/test_bench_ceiling.py (the ceiling loops are psph's); the benchmarks'
+#            smoke test (tests/test_gpu_tools.py) is left to CI's simulated GPU, as the
+#            device call runs the benchmarks themselves
 #   driver   tests/test_gpu_driver.py: whole runs (sod, small sphere, restart, float32)
 #   mpi      the 2-rank GPU test of tests/test_gpu_driver.py under mpiexec -n 2 (both
 #            ranks share the GPU)
@@ -33,8 +34,8 @@ else
     echo "gpu_check: no usable GPU (CuPy + CUDA device); GPU tiers report skips"
 fi
 
-echo "== unit: tests/test_gpu.py, test_bench_ceiling.py, test_gpu_tools.py"
-$PY -m pytest -q -rs -p no:cacheprovider tests/test_gpu.py tests/test_bench_ceiling.py tests/test_gpu_tools.py --junitxml="$OUT/unit.xml" 2>&1 | tail -15
+echo "== unit: tests/test_gpu.py, test_bench_ceiling.py"
+$PY -m pytest -q -rs -p no:cacheprovider tests/test_gpu.py tests/test_bench_ceiling.py --junitxml="$OUT/unit.xml" 2>&1 | tail -15
 echo "== driver: tests/test_gpu_driver.py"
 $PY -m pytest -q -rs -p no:cacheprovider tests/test_gpu_driver.py --junitxml="$OUT/driver.xml" 2>&1 | tail -15
 
@@ -123,7 +124,7 @@ def fmt(v):
 
 
 rows = []
-for tier, xml, rep in (("unit (test_gpu, bench_ceiling, gpu_tools)", "unit.xml", "unit_report.json"),
+for tier, xml, rep in (("unit (test_gpu, test_bench_ceiling)", "unit.xml", "unit_report.json"),
                        ("driver (tests/test_gpu_driver.py)", "driver.xml", "driver_report.json"),
                        ("mpi: 2 ranks, one GPU", "mpi.xml", None)):
     c = counts(out / xml)
