@@ -311,53 +311,70 @@ class Simulation:
         else:
             ps.drop_halos()
         width = self._search_radius()
-        for widen in range(MAX_WIDEN + 1):
-            with T("halos"):
-                try:
-                    d.exchange_halos(ps, width)
-                except ValueError as exc:  # a periodic box shorter than two halo widths
-                    raise SimulationFailure(f"step {self.step_no} (t = {self.t:.6g}): {exc}") from None
-            with T("neighbours"):
-                try:
-                    if self.adaptive:  # each H_a may grow to min(grow H_a, width)
-                        b.neighbours(ps, width, self.cfg.h_grow * 2.0 ** widen)
-                    else:
-                        b.neighbours(ps)
-                    astray = None
-                except RuntimeError as exc:  # a grid too large: a particle flung astray
-                    if not self._mood_mpi:
-                        raise
-                    astray = str(exc)
-                if self._mood_mpi:  # a mood step decides on it on every rank alike
-                    msgs = [m for m in self.comm.allgather(astray) if m]
-                    if msgs:
-                        raise RuntimeError(msgs[0])
-            with T("density"):
-                st = b.density(ps)
-            if st is None or not self._closure_wider(st, width, last=widen == MAX_WIDEN):
+        widen = 0
+        old = None
+        while True:
+            st = self._closure(width, widen)
+            last = widen == MAX_WIDEN
+            if not self.device_checks and st is not None and self._closure_wider(st, width, last):
+                widen, width = widen + 1, min(2.0 * width, self.h_limit)
+                ps.drop_halos()
+                continue
+            with T("eos"):
+                b.eos(ps)
+                b.av_switch_factor(ps)
+            if not self.device_checks:
+                self._check_state()
+            with T("halos_rho"):
+                d.update_halos(ps, self.halo_fields)
+            n = ps.n_owned
+            if old is None:  # dv, de before this evaluation (a redo keeps the first copy)
+                old = (ps.dv[:n].copy(), ps.de[:n].copy())
+            with T("rhs"):
+                diag = b.rhs(ps)
+            if not self.device_checks:
+                self._check_rhs(diag)
+                with T("dt"):
+                    self.dt_next = self._dt(diag)
                 break
-            width = min(2.0 * width, self.h_limit)
+            # device: the closure's counts come with the evaluation's one read; a closure
+            # that needs a wider search (rare after the first steps) redoes it from there
+            with T("dt"):
+                again = self._device_tail(diag, st, width, last)
+            if not again:
+                break
+            widen, width = widen + 1, min(2.0 * width, self.h_limit)
             ps.drop_halos()
-        with T("eos"):
-            b.eos(ps)
-            b.av_switch_factor(ps)
-        if not self.device_checks:
-            self._check_state()
-        with T("halos_rho"):
-            d.update_halos(ps, self.halo_fields)
-        n = ps.n_owned
-        old = (ps.dv[:n].copy(), ps.de[:n].copy())
-        with T("rhs"):
-            diag = b.rhs(ps)
-        if self.device_checks:
-            with T("dt"):
-                self._device_tail(diag)
-        else:
-            self._check_rhs(diag)
-            with T("dt"):
-                self.dt_next = self._dt(diag)
         self._check_dt()
         return old
+
+    def _closure(self, width, widen):
+        """Halos of width ``width``, the grid and the density (the H_a closure in
+        adaptive mode, each H_a growing to at most min(h_grow 2^widen H_a, width));
+        returns the closure's status (None with fixed H)."""
+        ps, b, d, T = self.ps, self.backend, self.domain, self.timers
+        with T("halos"):
+            try:
+                d.exchange_halos(ps, width)
+            except ValueError as exc:  # a periodic box shorter than two halo widths
+                raise SimulationFailure(f"step {self.step_no} (t = {self.t:.6g}): {exc}") from None
+        with T("neighbours"):
+            try:
+                if self.adaptive:  # each H_a may grow to min(grow H_a, width)
+                    b.neighbours(ps, width, self.cfg.h_grow * 2.0 ** widen)
+                else:
+                    b.neighbours(ps)
+                astray = None
+            except RuntimeError as exc:  # a grid too large: a particle flung astray
+                if not self._mood_mpi:
+                    raise
+                astray = str(exc)
+            if self._mood_mpi:  # a mood step decides on it on every rank alike
+                msgs = [m for m in self.comm.allgather(astray) if m]
+                if msgs:
+                    raise RuntimeError(msgs[0])
+        with T("density"):
+            return b.density(ps)
 
     def _check_dt(self) -> None:
         """Collective (dt_next is a global minimum): stop with TimeStepCollapse when the
@@ -498,7 +515,7 @@ class Simulation:
             return s + f"dv = {to_host(ps.dv[i])}, de = {float(ps.de[i]):.6g}"
         return what
 
-    def _device_tail(self, diag) -> None:
+    def _device_tail(self, diag, st=None, width=None, last=False) -> bool:
         """The end of an evaluation on a device backend (mood off): the state checks
         (_check_state), the rhs checks and fallback counters (_check_rhs), the time
         step's reductions (_dt) and the next search radius's H_a statistics, formed on
@@ -507,7 +524,10 @@ class Simulation:
         path (which checks the state before the rhs; here the rhs of a bad state is
         formed, then the state's failure is raised first: a snap_failed.h5 of a state
         failure holds that rhs in dv, de, where the host path's holds the previous
-        evaluation's)."""
+        evaluation's). With the closure's status ``st`` its counts are read too; where a
+        closure needs a wider search or did not converge, _closure_wider decides as on
+        the host path and True (redo the evaluation wider) is returned before any other
+        check."""
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         bad_state = self._bad_state()
         fluid = ps.kind[:n] == FLUID
@@ -525,9 +545,23 @@ class Simulation:
         keys = sorted(terms)
         h_stats = ([ps.H[:n].max(), ps.H[:n].sum()]
                    if (self.adaptive and n and self.comm.size == 1) else [])
+        closure = []
+        if st is not None:
+            status = st["status"]
+            closure = [(status == H_NEEDS_WIDER).sum(dtype=np.int64),
+                       (status == H_NO_CONVERGENCE).sum(dtype=np.int64),
+                       st["iters"].sum(dtype=np.int64)]
         vals = ([bad_state.sum(dtype=np.int64), (~ok).sum(dtype=np.int64), n_fb, n_fluid]
-                + [terms[k] for k in keys] + h_stats)
+                + [terms[k] for k in keys] + h_stats + closure)
         got = to_host(xp.stack([xp.asarray(v, dtype=np.float64) for v in vals])).tolist()
+        if st is not None:
+            n_w, n_s, iters = (int(v) for v in got[-3:])
+            got = got[:-3]
+            if self.comm.allreduce(int(n_w > 0 or n_s > 0), "max"):
+                if self._closure_wider(st, width, last):
+                    return True
+            else:
+                self.h_iters = (iters, n)
         self._fail_n(int(got[0]), lambda: xp.flatnonzero(bad_state), self._what_state)
         if fb is not None:
             self.fallback_count += int(got[2])
@@ -538,6 +572,7 @@ class Simulation:
             # the host path sums after it; the max would be exact, the float sum is not)
             self._h_local = (got[-2], got[-1], n) if n else (0.0, 0.0, 0)
         self.dt_next = self._dt_from(dict(zip(keys, got[4:4 + len(keys)])))
+        return False
 
     def _dt(self, diag):
         """The next step: cfg.dt (fixed) or the Courant and force limits (courant),

@@ -261,14 +261,14 @@ def test_device_tail_equals_the_host_checks(h_mode):
 def test_host_reads_per_step():
     """On the simulated GPU (tests/cudasim.py counts every host read of a device value,
     which a device makes a synchronisation): a leapfrog step of the one-rank sphere
-    reads back at most 5 values in adaptive mode (grid: bounding box, cell count; the
-    closure's counts; the evaluation's checks and time step; the kept state's check)
-    and 4 with fixed H. Before the checks were batched: 16 and 11."""
+    reads back at most 4 values in adaptive mode and with fixed H (grid: bounding box,
+    cell count; the evaluation's checks, time step and closure counts; the kept state's
+    check). Before the checks were batched: 16 and 11."""
     import cupy
     if not hasattr(cupy, "HOST_READS"):
         pytest.skip("counts host reads on the simulated GPU only (PSPH_CUDA_SIM=1)")
     per_step = {}
-    for h_mode, bound in (("adaptive", 5), ("fixed", 4)):
+    for h_mode, bound in (("adaptive", 4), ("fixed", 4)):
         counts = []
         for t_end in (0.02, 0.08):
             from psph.config import resolve
