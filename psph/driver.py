@@ -422,19 +422,28 @@ class Simulation:
         msgs = [m for m in self.comm.allgather(msg) if m]
         raise SimulationFailure(msgs[0])
 
-    def _closure_wider(self, st, width, last) -> bool:
+    @staticmethod
+    def _closure_counts(st):
+        """Particles whose closure needs a wider search, that did not converge, and the
+        iterations: three scalars of the array module (device scalars on a GPU)."""
+        status = st["status"]
+        return [(status == H_NEEDS_WIDER).sum(dtype=np.int64),
+                (status == H_NO_CONVERGENCE).sum(dtype=np.int64),
+                st["iters"].sum(dtype=np.int64)]
+
+    def _closure_wider(self, st, width, last, counts=None) -> bool:
         """Collective: True if some particle's H_a closure has its root beyond its
         bracket top min(grow H_a, width) (the caller doubles grow and the search radius
         ``width``, up to the cap, and repeats); raises for a closure that did not
         converge, or still needs more at the last widening. A particle whose top is the
-        cap (H_a = width = h_limit) is capped, not widened."""
+        cap (H_a = width = h_limit) is capped, not widened. ``counts``: the host values
+        of _closure_counts where the caller read them already."""
         xp = self.ps.xp
         status = st["status"]
         is_wider, is_stuck = status == H_NEEDS_WIDER, status == H_NO_CONVERGENCE
-        # the three counts in one host read (a device backend synchronises once)
-        n_w, n_s, iters = (int(c) for c in to_host(xp.stack(
-            [is_wider.sum(dtype=np.int64), is_stuck.sum(dtype=np.int64),
-             st["iters"].sum(dtype=np.int64)])).tolist())
+        if counts is None:  # the three counts in one host read
+            counts = to_host(xp.stack(self._closure_counts(st))).tolist()
+        n_w, n_s, iters = (int(c) for c in counts)
         self.h_iters = (iters, self.ps.n_owned)
         ps = self.ps
         self._fail_n(n_s, lambda: xp.flatnonzero(is_stuck),
@@ -484,6 +493,16 @@ class Simulation:
     def _check_rhs(self, diag):
         if self._mood_mask is not None or self._mood_mpi:
             diag = self._mood_rhs(diag)
+        ok, fluid = self._rhs_ok(diag)
+        S, fb = diag.get("S"), diag.get("fallback")
+        if S is not None and fb is not None:
+            self.fallback_count += int(fb[fluid].sum())
+            self.fluid_evals += int(fluid.sum())
+        self._fail(self.ps.xp.flatnonzero(~ok), self._what_rhs(S))
+
+    def _rhs_ok(self, diag):
+        """(ok, fluid) over the owned particles: ok where dv, de are finite and, for DF,
+        S_a can be divided by; fluid the FLUID mask."""
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         fluid = ps.kind[:n] == FLUID
         ok = xp.isfinite(ps.dv[:n]).all(axis=1) & xp.isfinite(ps.de[:n])
@@ -497,11 +516,8 @@ class Simulation:
                 keep |= diag["mood"]
             if fb is not None:  # the KD fallback does not divide by S_a
                 keep |= fb.astype(bool)
-                self.fallback_count += int(fb[fluid].sum())
-                self.fluid_evals += int(fluid.sum())
             ok &= ~fluid | keep
-        bad = xp.flatnonzero(~ok)
-        self._fail(bad, self._what_rhs(S))
+        return ok, fluid
 
     def _what_rhs(self, S):
         ps = self.ps
@@ -530,40 +546,30 @@ class Simulation:
         check."""
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         bad_state = self._bad_state()
-        fluid = ps.kind[:n] == FLUID
-        ok = xp.isfinite(ps.dv[:n]).all(axis=1) & xp.isfinite(ps.de[:n])
+        ok, fluid = self._rhs_ok(diag)
         S, fb = diag.get("S"), diag.get("fallback")
         n_fb = n_fluid = 0
-        if S is not None:
-            keep = (S == 0) | (S > S_MIN_REL * ps.rho[:n])
-            if fb is not None:
-                keep |= fb.astype(bool)
-                n_fb = xp.where(fluid, fb, 0).sum(dtype=np.int64)
-                n_fluid = fluid.sum(dtype=np.int64)
-            ok &= ~fluid | keep
+        if S is not None and fb is not None:
+            n_fb = xp.where(fluid, fb, 0).sum(dtype=np.int64)
+            n_fluid = fluid.sum(dtype=np.int64)
         terms = self._dt_terms(diag)
         keys = sorted(terms)
         h_stats = ([ps.H[:n].max(), ps.H[:n].sum()]
                    if (self.adaptive and n and self.comm.size == 1) else [])
-        closure = []
-        if st is not None:
-            status = st["status"]
-            closure = [(status == H_NEEDS_WIDER).sum(dtype=np.int64),
-                       (status == H_NO_CONVERGENCE).sum(dtype=np.int64),
-                       st["iters"].sum(dtype=np.int64)]
+        closure = self._closure_counts(st) if st is not None else []
         vals = ([bad_state.sum(dtype=np.int64), (~ok).sum(dtype=np.int64), n_fb, n_fluid]
                 + [terms[k] for k in keys] + h_stats + closure)
         got = to_host(xp.stack([xp.asarray(v, dtype=np.float64) for v in vals])).tolist()
         if st is not None:
-            n_w, n_s, iters = (int(v) for v in got[-3:])
+            counts = tuple(int(v) for v in got[-3:])
             got = got[:-3]
-            if self.comm.allreduce(int(n_w > 0 or n_s > 0), "max"):
-                if self._closure_wider(st, width, last):
+            if self.comm.allreduce(int(counts[0] > 0 or counts[1] > 0), "max"):
+                if self._closure_wider(st, width, last, counts):
                     return True
             else:
-                self.h_iters = (iters, n)
+                self.h_iters = (counts[2], n)
         self._fail_n(int(got[0]), lambda: xp.flatnonzero(bad_state), self._what_state)
-        if fb is not None:
+        if S is not None and fb is not None:
             self.fallback_count += int(got[2])
             self.fluid_evals += int(got[3])
         self._fail_n(int(got[1]), lambda: xp.flatnonzero(~ok), self._what_rhs(S))

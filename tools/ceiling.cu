@@ -10,19 +10,32 @@ struct Off {
     int x, y, z;
 };
 
-template <bool SELF, typename Body>
-__device__ __forceinline__ i64 for_each_offset(i64 t, int n, int w, const Vec4* __restrict__ P,
-                                              const Off* __restrict__ offs, int noff,
-                                              preal H2, Body body)
+struct Site {
+    int ix, iy, iz;
+    i64 a;  // lattice index
+};
+
+__device__ __forceinline__ Site interior_site(i64 t, int n, int w)
 {
-    // interior particle t (lattice order, x fastest) -> its lattice index a; body(b, pb,
-    // r_ab, r^2) for every offset b within H (SELF: r = 0, the particle itself, too)
+    // interior particle t (lattice order, x fastest) -> its lattice coordinates, index
     const int m = n - 2 * w;
-    const int ix = w + (int)(t % m);
-    const int iy = DIM > 1 ? w + (int)((t / m) % m) : 0;
-    const int iz = DIM > 2 ? w + (int)(t / ((i64)m * m)) : 0;
-    const i64 a = ix + (i64)n * (iy + (i64)n * iz);
-    const Vec4 pa = P[a];
+    Site s;
+    s.ix = w + (int)(t % m);
+    s.iy = DIM > 1 ? w + (int)((t / m) % m) : 0;
+    s.iz = DIM > 2 ? w + (int)(t / ((i64)m * m)) : 0;
+    s.a = s.ix + (i64)n * (s.iy + (i64)n * s.iz);
+    return s;
+}
+
+template <bool SELF, typename Body>
+__device__ __forceinline__ void for_each_offset(const Site& s, int n, const Vec4* __restrict__ P,
+                                               const Off* __restrict__ offs, int noff,
+                                               preal H2, Body body)
+{
+    // body(b, pb, r_ab, r^2) for every offset b within H of site s (SELF: r = 0, the
+    // particle itself, too)
+    const int ix = s.ix, iy = s.iy, iz = s.iz;
+    const Vec4 pa = P[s.a];
     for (int k = 0; k < noff; ++k) {
         const Off o = offs[k];
         const i64 b = (ix + o.x) + (i64)n * ((iy + o.y) + (i64)n * (iz + o.z));
@@ -32,7 +45,6 @@ __device__ __forceinline__ i64 for_each_offset(i64 t, int n, int w, const Vec4* 
         if (SELF ? r2 < H2 : (r2 < H2 && r2 != PR(0.0)))
             body(b, pb, dx0, dx1, dx2, r2);
     }
-    return a;
 }
 
 extern "C" __global__ void ceiling_density(i64 n_in, int n, int w, const Vec4* __restrict__ P,
@@ -44,11 +56,12 @@ extern "C" __global__ void ceiling_density(i64 n_in, int n, int w, const Vec4* _
         return;
     const preal inv_H = PR(R(1.0) / H);
     real sum = R(0.0);
-    const i64 a = for_each_offset<true>(t, n, w, P, offs, noff, PR(H * H),
+    const Site s = interior_site(t, n, w);
+    for_each_offset<true>(s, n, P, offs, noff, PR(H * H),
         [&](i64 b, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
             sum += PR(pb.w) * kernel_w(psqrt(r2) * inv_H);
         });
-    rho[a] = (double)(sum * normw);
+    rho[s.a] = (double)(sum * normw);
 }
 
 extern "C" __global__ void ceiling_force(i64 n_in, int n, int w, const Vec4* __restrict__ P,
@@ -64,17 +77,16 @@ extern "C" __global__ void ceiling_force(i64 n_in, int n, int w, const Vec4* __r
     if (t >= n_in)
         return;
     const preal inv_H = PR(R(1.0) / H);
-    const int m = n - 2 * w;   // the particle's own records (for_each_offset's a)
-    const i64 a0 = (w + t % m) + (i64)n * ((DIM > 1 ? w + (t / m) % m : 0)
-                                           + (i64)n * (DIM > 2 ? w + t / ((i64)m * m) : 0));
-    const Vec4 va = V[a0], ta = T[a0];
+    const Site s = interior_site(t, n, w);
+    const i64 a = s.a;
+    const Vec4 va = V[a], ta = T[a];
     const real pa_rho2 = ta.w;
     const preal pa_rho2_p = PR(pa_rho2);
     const preal normf_p = PR(normf), alpha_p = PR(alpha), beta_p = PR(beta), eps_p = PR(eps);
     const preal alpha_tc_p = PR(alpha_tc), rho_a = PR(ta.x), c_a = PR(ta.z);
     real acc0 = R(0.0), acc1 = R(0.0), acc2 = R(0.0), work_p = R(0.0), heat = R(0.0);
     real vmax = ta.z;
-    const i64 a = for_each_offset<false>(t, n, w, P, offs, noff, PR(H * H),
+    for_each_offset<false>(s, n, P, offs, noff, PR(H * H),
         [&](i64 b, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
             const Vec4 vb = V[b];
             const Vec4 tb = T[b];
