@@ -166,6 +166,16 @@ class Simulation:
         self.device_checks = bool(self.comm.allreduce(
             int(getattr(self.backend, "xp", np) is not np and not self.mood_on), "min"))
         self._h_local = None
+        # the device path's other deferred reads: the grid's own (bounding box, cell
+        # count: the box predicted from the last step, _predict_box) and the kept
+        # state's check (_kept_bad), both taken along in _device_tail's one read
+        self._box_terms = None  # host (3, 2, dim): min, max of x, v, dv after the last step
+        self._box = None        # the predicted box of the evaluation under way
+        self._exact_cells = False  # the redo of a grid whose cell tables were too small
+        self._kept_bad = None
+        self.grid_redos = 0  # device path: evaluations redone as their grid was wrong
+        if self.device_checks:
+            self.backend.defer_reads = True
         lo, hi, periodic = scene.box()
         self.domain = Domain(self.comm, scene.dim, lo, hi, periodic, cfg.H)
         self.t = 0.0
@@ -298,9 +308,11 @@ class Simulation:
         return ps
 
     # -- one right-hand-side evaluation ----------------------------------------------
-    def evaluate(self, migrate: bool):
+    def evaluate(self, migrate: bool, kick=None):
         """Run the stages of one evaluation (see module doc). Returns the previous dv,
-        de of the owned particles (as they stand after migration)."""
+        de of the owned particles (as they stand after migration). ``kick``: the
+        leapfrog's corrector factor dt/2 that follows (the device path checks the kept
+        e and forms the next grid's box terms with the evaluation's read)."""
         ps, b, d, T = self.ps, self.backend, self.domain, self.timers
         if migrate:
             with T("migrate"):
@@ -314,6 +326,9 @@ class Simulation:
         widen = 0
         old = None
         while True:
+            # (device path: a grid redone after its read starts from the same H_a)
+            h_before = (ps.H[:ps.n_owned].copy() if self.device_checks and self.adaptive
+                        else None)
             st = self._closure(width, widen)
             last = widen == MAX_WIDEN
             if not self.device_checks and st is not None and self._closure_wider(st, width, last):
@@ -340,11 +355,16 @@ class Simulation:
             # device: the closure's counts come with the evaluation's one read; a closure
             # that needs a wider search (rare after the first steps) redoes it from there
             with T("dt"):
-                again = self._device_tail(diag, st, width, last)
-            if not again:
+                again = self._device_tail(diag, st, width, last, old, kick)
+            if again is None:
                 break
-            widen, width = widen + 1, min(2.0 * width, self.h_limit)
             ps.drop_halos()
+            if again == "grid":  # the same closure on a grid built from read values
+                if h_before is not None:
+                    ps.H[:ps.n_owned] = h_before
+                continue
+            widen, width = widen + 1, min(2.0 * width, self.h_limit)
+        self._exact_cells = False
         self._check_dt()
         return old
 
@@ -359,11 +379,16 @@ class Simulation:
             except ValueError as exc:  # a periodic box shorter than two halo widths
                 raise SimulationFailure(f"step {self.step_no} (t = {self.t:.6g}): {exc}") from None
         with T("neighbours"):
+            # device path: the predicted box where there are no halos (their positions
+            # are not in it) and a cell-table capacity, both checked in _device_tail
+            kw = ({"box": self._box if ps.n == ps.n_owned else None,
+                   "ncell_cap": None if self._exact_cells else "auto"}
+                  if self.device_checks else {})
             try:
                 if self.adaptive:  # each H_a may grow to min(grow H_a, width)
-                    b.neighbours(ps, width, self.cfg.h_grow * 2.0 ** widen)
+                    b.neighbours(ps, width, self.cfg.h_grow * 2.0 ** widen, **kw)
                 else:
-                    b.neighbours(ps)
+                    b.neighbours(ps, **kw)
                 astray = None
             except RuntimeError as exc:  # a grid too large: a particle flung astray
                 if not self._mood_mpi:
@@ -483,12 +508,17 @@ class Simulation:
 
     def _check_kept(self):
         """The state kept after the corrector (the evaluation checked the predicted
-        one): e of owned fluid particles finite and positive."""
+        one): e of owned fluid particles finite and positive. On the device path the
+        count came with the evaluation's read (_device_tail: the same e, formed as the
+        corrector forms it); the index search runs only where it is not 0."""
         ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
         e = ps.e[:n]
-        bad = xp.flatnonzero((ps.kind[:n] == FLUID) & ~(e > 0))
-        self._fail(bad, lambda i: f"e = {float(e[i]):.6g} after the step's corrector "
-                                  f"(rho = {float(ps.rho[i]):.6g})")
+        n_bad, self._kept_bad = self._kept_bad, None
+        if n_bad is None:
+            n_bad = int(((ps.kind[:n] == FLUID) & ~(e > 0)).sum())
+        self._fail_n(n_bad, lambda: xp.flatnonzero((ps.kind[:n] == FLUID) & ~(e > 0)),
+                     lambda i: f"e = {float(e[i]):.6g} after the step's corrector "
+                               f"(rho = {float(ps.rho[i]):.6g})")
 
     def _check_rhs(self, diag):
         if self._mood_mask is not None or self._mood_mpi:
@@ -531,7 +561,7 @@ class Simulation:
             return s + f"dv = {to_host(ps.dv[i])}, de = {float(ps.de[i]):.6g}"
         return what
 
-    def _device_tail(self, diag, st=None, width=None, last=False) -> bool:
+    def _device_tail(self, diag, st=None, width=None, last=False, old=None, kick=None):
         """The end of an evaluation on a device backend (mood off): the state checks
         (_check_state), the rhs checks and fallback counters (_check_rhs), the time
         step's reductions (_dt) and the next search radius's H_a statistics, formed on
@@ -540,45 +570,93 @@ class Simulation:
         path (which checks the state before the rhs; here the rhs of a bad state is
         formed, then the state's failure is raised first: a snap_failed.h5 of a state
         failure holds that rhs in dv, de, where the host path's holds the previous
-        evaluation's). With the closure's status ``st`` its counts are read too; where a
-        closure needs a wider search or did not converge, _closure_wider decides as on
-        the host path and True (redo the evaluation wider) is returned before any other
-        check."""
-        ps, n, xp = self.ps, self.ps.n_owned, self.ps.xp
+        evaluation's). Taken along: the closure's counts (with ``st``), the backend's
+        deferred grid checks and longest list (tail_values), and with the leapfrog's
+        ``kick`` (dt/2, ``old`` = the dv, de before the evaluation) the kept e's check
+        (_check_kept) and the next grid's box terms (_predict_box, one rank).
+        Returns None, or "grid" (the grid was wrong: redo this closure; checked before
+        anything that used it) or "wider" (a closure needs a wider search or did not
+        converge: _closure_wider decided as on the host path)."""
+        ps, n, xp, b = self.ps, self.ps.n_owned, self.ps.xp, self.backend
         bad_state = self._bad_state()
         ok, fluid = self._rhs_ok(diag)
         S, fb = diag.get("S"), diag.get("fallback")
-        n_fb = n_fluid = 0
+        parts = {"bad_state": bad_state.sum(dtype=np.int64), "bad_rhs": (~ok).sum(dtype=np.int64)}
         if S is not None and fb is not None:
-            n_fb = xp.where(fluid, fb, 0).sum(dtype=np.int64)
-            n_fluid = fluid.sum(dtype=np.int64)
+            parts["n_fb"] = xp.where(fluid, fb, 0).sum(dtype=np.int64)
+            parts["n_fluid"] = fluid.sum(dtype=np.int64)
         terms = self._dt_terms(diag)
-        keys = sorted(terms)
-        h_stats = ([ps.H[:n].max(), ps.H[:n].sum()]
-                   if (self.adaptive and n and self.comm.size == 1) else [])
-        closure = self._closure_counts(st) if st is not None else []
-        vals = ([bad_state.sum(dtype=np.int64), (~ok).sum(dtype=np.int64), n_fb, n_fluid]
-                + [terms[k] for k in keys] + h_stats + closure)
-        got = to_host(xp.stack([xp.asarray(v, dtype=np.float64) for v in vals])).tolist()
+        parts.update({"dt:" + k: v for k, v in terms.items()})
+        if self.adaptive and n and self.comm.size == 1:
+            parts["h_max"], parts["h_sum"] = ps.H[:n].max(), ps.H[:n].sum()
         if st is not None:
-            counts = tuple(int(v) for v in got[-3:])
-            got = got[:-3]
+            parts.update(zip(("n_wider", "n_stuck", "iters"), self._closure_counts(st)))
+        grid = b.tail_values()
+        parts.update({"grid:" + k: v for k, v in grid.items()})
+        if kick is not None and n:
+            # the corrector's e and v (the same operations as _leapfrog's _fluid_add)
+            e_kept = ps.e[:n] + kick * (ps.de[:n] - old[1])
+            parts["kept_bad"] = (fluid & ~(e_kept > 0)).sum(dtype=np.int64)
+            if self.comm.size == 1:
+                v = ps.v[:n] + kick * (ps.dv[:n] - old[0])
+                if not self.all_fluid:
+                    v = xp.where(fluid[:, None], v, ps.v[:n])
+                parts["box"] = b.box_terms(ps.x[:n], v, ps.dv[:n])
+        flat = [xp.asarray(v, dtype=np.float64).reshape(-1) for v in parts.values()]
+        vals = to_host(xp.concatenate(flat))
+        got, at = {}, 0
+        for k, f in zip(parts, flat):
+            got[k] = float(vals[at]) if f.size == 1 and k != "box" else vals[at:at + f.size]
+            at += f.size
+        if grid:
+            cells, box_bad = b.tail_read({k: got["grid:" + k] for k in grid})
+            redo = cells or box_bad
+            if self.comm.size > 1:  # a redo exchanges halos again: every rank alike
+                redo = bool(self.comm.allreduce(int(redo), "max"))
+            if redo:
+                self.grid_redos += 1
+                self._exact_cells = True
+                if box_bad:
+                    self._box = None
+                return "grid"
+        if st is not None:
+            counts = (int(got["n_wider"]), int(got["n_stuck"]), int(got["iters"]))
             if self.comm.allreduce(int(counts[0] > 0 or counts[1] > 0), "max"):
                 if self._closure_wider(st, width, last, counts):
-                    return True
+                    return "wider"
             else:
                 self.h_iters = (counts[2], n)
-        self._fail_n(int(got[0]), lambda: xp.flatnonzero(bad_state), self._what_state)
-        if S is not None and fb is not None:
-            self.fallback_count += int(got[2])
-            self.fluid_evals += int(got[3])
-        self._fail_n(int(got[1]), lambda: xp.flatnonzero(~ok), self._what_rhs(S))
+        self._fail_n(int(got["bad_state"]), lambda: xp.flatnonzero(bad_state), self._what_state)
+        if "n_fb" in got:
+            self.fallback_count += int(got["n_fb"])
+            self.fluid_evals += int(got["n_fluid"])
+        self._fail_n(int(got["bad_rhs"]), lambda: xp.flatnonzero(~ok), self._what_rhs(S))
         if self.adaptive and self.comm.size == 1:
             # (one rank only: under MPI the next migration reorders the sum's terms, and
             # the host path sums after it; the max would be exact, the float sum is not)
-            self._h_local = (got[-2], got[-1], n) if n else (0.0, 0.0, 0)
-        self.dt_next = self._dt_from(dict(zip(keys, got[4:4 + len(keys)])))
-        return False
+            self._h_local = (got["h_max"], got["h_sum"], n) if n else (0.0, 0.0, 0)
+        if kick is not None:
+            self._kept_bad = int(got.get("kept_bad", 0))
+            if "box" in got:
+                self._box_terms = got["box"].reshape(3, 2, ps.dim)
+        self.dt_next = self._dt_from({k[3:]: got["dt:" + k] for k in terms})
+        return None
+
+    @staticmethod
+    def _predict_box(terms, dt):
+        """(lo, hi) that contain every position after a drift of dt, from the min and
+        max per axis of x, v and dv before it (``terms``, (3, 2, dim)): x + dt v +
+        dt^2/2 a lies within x_min + dt min(v_min, 0) + dt^2/2 min(a_min, 0) and the
+        like above, padded by 1e-9 of the box for the drift's rounding. None where a
+        term is not finite (no particle, or a state the checks will stop)."""
+        (xlo, xhi), (vlo, vhi), (alo, ahi) = terms
+        h = 0.5 * dt * dt
+        lo = xlo + dt * np.minimum(vlo, 0.0) + h * np.minimum(alo, 0.0)
+        hi = xhi + dt * np.maximum(vhi, 0.0) + h * np.maximum(ahi, 0.0)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            return None
+        pad = 1e-9 * ((hi - lo) + np.maximum(np.abs(lo), np.abs(hi)))
+        return lo - pad, hi + pad
 
     def _dt(self, diag):
         """The next step: cfg.dt (fixed) or the Courant and force limits (courant),
@@ -1049,6 +1127,7 @@ class Simulation:
     def _restore_state(self, saved) -> None:
         arrays, n, self.t, self.step_no, self.dt_next, cuts, n_bal = saved
         self._h_local = None  # the H_a statistics are those of the state left
+        self._box_terms = self._box = self._kept_bad = None  # (likewise)
         for k, a in arrays.items():
             setattr(self.ps, k, a.copy())
         self.ps.n_owned = n
@@ -1086,11 +1165,21 @@ class Simulation:
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
         x, v, e, a, de = ps.x[:n], ps.v[:n], ps.e[:n], ps.dv[:n], ps.de[:n]
+        if self.device_checks and self.comm.size == 1:
+            # the grid's box predicted from x, v, dv (read with the last step's checks;
+            # formed from the state after a start, a restart or a retry: the same values)
+            if self._box_terms is None:
+                self._box_terms = to_host(self.backend.box_terms(x, v, a))
+            self._box = self._predict_box(self._box_terms, dt)
+        self._box_terms = None
         x += dt * v  # frozen particles drift with their constant velocity
         self._fluid_add(x, fl, 0.5 * dt * dt * a)
         self._fluid_add(v, fl, dt * a)
         self._fluid_add(e, fl, dt * de)
-        a_old, de_old = self.evaluate(migrate=True)
+        try:
+            a_old, de_old = self.evaluate(migrate=True, kick=0.5 * dt)
+        finally:
+            self._box = None
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
         self._fluid_add(ps.v[:n], fl, 0.5 * dt * (ps.dv[:n] - a_old))
@@ -1261,6 +1350,7 @@ class Simulation:
             "balance_log": self.balance_log,
             "neighbour_log": self.h_log,
             "h_capped": self.h_capped,
+            "grid_redos": self.grid_redos,
             "retries": self.retries,
             "df_fallback_fraction": (self.comm.allreduce(self.fallback_count)
                                      / max(self.comm.allreduce(self.fluid_evals), 1)),

@@ -261,14 +261,16 @@ def test_device_tail_equals_the_host_checks(h_mode):
 def test_host_reads_per_step():
     """On the simulated GPU (tests/cudasim.py counts every host read of a device value,
     which a device makes a synchronisation): a leapfrog step of the one-rank sphere
-    reads back at most 4 values in adaptive mode and with fixed H (grid: bounding box,
-    cell count; the evaluation's checks, time step and closure counts; the kept state's
-    check). Before the checks were batched: 16 and 11."""
+    reads back once, in adaptive mode and with fixed H: the evaluation's read holds its
+    checks, time step, closure counts, the grid's deferred checks (predicted box, cell
+    tables' capacity), the kept state's check and the next box's terms (the issue asks
+    <= 2). Before the checks were batched: 16 and 11; before the grid's reads were
+    deferred: 4 and 4."""
     import cupy
     if not hasattr(cupy, "HOST_READS"):
         pytest.skip("counts host reads on the simulated GPU only (PSPH_CUDA_SIM=1)")
     per_step = {}
-    for h_mode, bound in (("adaptive", 4), ("fixed", 4)):
+    for h_mode, bound in (("adaptive", 1), ("fixed", 1)):
         counts = []
         for t_end in (0.02, 0.08):
             from psph.config import resolve
@@ -289,3 +291,60 @@ def test_host_reads_per_step():
         per_step[h_mode] = (r2 - r1) / (s2 - s1)
         assert per_step[h_mode] <= bound, (h_mode, per_step)
     REPORT["host reads per step (simulated)"] = per_step
+
+
+def _sphere_run(monkeypatch, box=None, cap=None, **sets):
+    """The one-rank sphere on the device path, its grid's predicted box (``box``:
+    "exact" = none, read back; "short" = one that misses a particle) and the cell
+    tables' capacity (``cap``: "exact" = the count read back; "short" = 1) forced."""
+    from psph.backends.gpu import GPUBackend
+    from psph.driver import Simulation
+    if box == "exact":
+        monkeypatch.setattr(Simulation, "_predict_box", staticmethod(lambda terms, dt: None))
+    elif box == "short":
+        real = Simulation._predict_box
+
+        def short(terms, dt):
+            lo, hi = real(terms, dt)
+            return lo, hi - 0.01 * (hi - lo)
+        monkeypatch.setattr(Simulation, "_predict_box", staticmethod(short))
+    if cap is not None:
+        monkeypatch.setattr(GPUBackend, "_ncell_capacity",
+                            lambda self, cell, n: None if cap == "exact" else 1)
+    summary, fields = simulate("sphere", "gpu", **{**SPHERE, "h_mode": "adaptive", **sets})
+    monkeypatch.undo()
+    return summary, fields
+
+
+@pytest.mark.parametrize("integrator", ["leapfrog", "rk2"])
+def test_grid_redo_gives_the_read_grid(monkeypatch, integrator):
+    """The device path builds the grid without host reads (the box predicted from the
+    last step, leapfrog only; the cell tables' capacity from the last count) and checks
+    both with the evaluation's read. A box that misses a particle or tables too small
+    must be found and the evaluation redone from the same H_a on a grid from read
+    values: bit for bit the run that read them back in the first place."""
+    def same(a, b):
+        for k in a:
+            np.testing.assert_array_equal(by_id(a)[k], by_id(b)[k], err_msg=k)
+
+    ref, f_read = _sphere_run(monkeypatch, box="exact", cap="exact", integrator=integrator)
+    pred, f_pred = _sphere_run(monkeypatch, integrator=integrator)
+    assert ref["failed"] is None and pred["failed"] is None
+    assert ref["grid_redos"] == 0 and pred["grid_redos"] == 0
+    assert pred["steps"] == ref["steps"]
+    # a short box: every leapfrog evaluation redone on the read box and count
+    s, f = _sphere_run(monkeypatch, box="short", integrator=integrator)
+    if integrator == "leapfrog":
+        assert s["grid_redos"] == s["steps"], s["grid_redos"]
+        same(f, f_read)
+    else:  # rk2 reads its box
+        assert s["grid_redos"] == 0
+    # tables too small: redone with the count read, on the same (predicted) box
+    s, f = _sphere_run(monkeypatch, cap="short", integrator=integrator)
+    evals = s["steps"] * (1 if integrator == "leapfrog" else 2)  # + the set-up's
+    assert s["grid_redos"] >= evals, (s["grid_redos"], evals)
+    same(f, f_pred)
+    # the predicted box against the read one: another cell origin, another sum order
+    pd = particle_diff(f_pred, f_read)
+    REPORT[f"driver sphere predicted box vs read box {integrator}"] = {"particles": pd}
+    assert max(pd.values()) < F64_PARTICLE_TOL, pd

@@ -32,7 +32,8 @@ the same order (common.cuh), so the same sums as the grid walk.
 Arrays: every method accepts a ParticleSet whose arrays are numpy (copied to the
 device, computed, results copied back into the numpy arrays: the tests against the CPU
 do this) or cupy (everything stays on the device; no host copy but a few scalars per
-step: the bounding box and the number of occupied cells). The ParticleSet's arrays are
+step: the bounding box and the number of occupied cells, or, on the driver's device
+path, none of its own: see :meth:`GPUBackend.neighbours`). The ParticleSet's arrays are
 always float64; ``dtype="float32"`` makes the sorted copies and the pair arithmetic
 float32 (positions stored relative to the box corner), the results are float64 arrays.
 ``dtype="mixed"``: sorted copies, sums over pairs and everything per particle in
@@ -260,17 +261,24 @@ class GPUGrid:
     ``scell``, the per-cell key ranges ``ranges`` (ncell, NROWS, 2) int32, and the box
     corner ``xmin`` (float32 positions are stored relative to it)."""
 
-    def __init__(self, backend, order, scell, ranges, xmin, n, n_owned):
+    def __init__(self, backend, order, scell, ranges, xmin, n, n_owned, ncell=None,
+                 ncell_dev=None, outside=None):
         self.backend = backend
         self.order, self.scell, self.ranges = order, scell, ranges
         self.xmin = xmin
         self.n, self.n_owned = n, n_owned
         self.lists, self.lcount, self.K = None, None, 0  # set by an adaptive density
+        # deferred checks (GPUBackend.tail_values): the occupied cells' count as a
+        # device scalar where the tables have a capacity instead (ncell None), and the
+        # count of particles outside a predicted box (None: the box was read)
+        self.ncell, self.ncell_dev, self.outside = ncell, ncell_dev, outside
 
     @property
     def n_cells(self) -> int:
-        """Number of occupied cells (the size of the cell tables)."""
-        return int(self.ranges.shape[0])
+        """Number of occupied cells (the used rows of the cell tables)."""
+        if self.ncell is None:
+            self.ncell = int(self.ncell_dev)
+        return self.ncell
 
     def sorted(self, field):
         """``field`` (numpy or cupy) in sorted order, as a cupy array."""
@@ -355,6 +363,11 @@ class GPUBackend:
         self.list_k = None        # capacity of the next evaluation's lists
         self.list_max = 0         # longest list of the last evaluation
         self.grow = 0.0
+        # the driver's device path sets it: host reads of the longest list and of the
+        # grid's checks wait for its one read per evaluation (tail_values, tail_read)
+        self.defer_reads = False
+        self._list_max_dev = None
+        self._ncell_last = None  # (occupied cells, cell size, particles) of the last grid
         # AV switch (av_switch = balsara): div v, |curl v| of the density pass (the
         # backend's arrays), the factor ps.av_s from them in av_switch_factor()
         self.av_switch = cfg.get("av_switch", "none") != "none" and bool(cfg.av)
@@ -405,12 +418,43 @@ class GPUBackend:
         return self.real(v)
 
     # -- stages --------------------------------------------------------------------
-    def neighbours(self, ps, h_search=None, grow=0.0) -> None:
+    def _bbox_partial(self, x):
+        """(nb, 2, dim) device array: per block the min and max of x's rows."""
+        n, dim = x.shape
+        nb = min(1024, (n + 255) // 256)
+        part = self.cp.empty((nb, 2, dim))
+        self._f("grid", "bbox_partial")((nb,), (256,), (np.int64(n), x, part))
+        return part
+
+    def box_terms(self, *arrays):
+        """Device array (len(arrays), 2, dim): per axis the min and max of each (n, dim)
+        array (+inf / -inf where n = 0), formed without a host read (the driver reads
+        them with an evaluation's checks and predicts the next grid's box from them)."""
+        cp = self.cp
+        out = []
+        for a in arrays:
+            a = self._dev(a, cp.float64)
+            if a.shape[0] == 0:
+                out.append(cp.stack([cp.full(a.shape[1], np.inf), cp.full(a.shape[1], -np.inf)]))
+                continue
+            part = self._bbox_partial(a)
+            out.append(cp.stack([part[:, 0].min(axis=0), part[:, 1].max(axis=0)]))
+        return cp.stack(out)
+
+    def neighbours(self, ps, h_search=None, grow=0.0, box=None, ncell_cap=None) -> None:
         """Stage 'neighbours': sort all particles by cell (cells of size H / NSUB, or
         h_search / NSUB in adaptive mode, h_search >= every H_a) and build the
         occupied-cell tables and their key ranges (see the module doc). ``grow`` > 0:
         the next closure lets each H_a grow to at most min(grow H_a, h_search) (0: to
-        h_search), which bounds its neighbour list."""
+        h_search), which bounds its neighbour list.
+
+        Without host reads (the driver's device path): ``box`` = (lo, hi), host arrays
+        that contain every position (predicted from the last step), instead of the
+        bounding box read back; ``ncell_cap``, a capacity of the cell tables instead of
+        the occupied cells' count read back. Whether the box held every particle and
+        the capacity every cell is left on the device (tail_values) for the driver's
+        one read; where not, it builds the grid again (tail_read). ``ncell_cap="auto"``:
+        from the last grid's count (read where there is none)."""
         cp = self.cp
         self.grid = None  # free the old tables first
         self.h_search = self.H if h_search is None else float(h_search)
@@ -421,17 +465,22 @@ class GPUBackend:
         if n == 0:
             z = cp.zeros(0, cp.int64)
             self.grid = GPUGrid(self, z, cp.zeros(0, cp.int32),
-                                cp.zeros((0, self.nrows, 2), cp.int32), np.zeros(dim), 0, 0)
+                                cp.zeros((0, self.nrows, 2), cp.int32), np.zeros(dim), 0, 0, 0)
             return
         if n >= 2 ** 31 - 1:
             raise RuntimeError(f"{n} particles on one device: sorted indices are int32, "
                                "at most 2^31 - 2 particles per rank")
-        nb = min(1024, (n + 255) // 256)
-        part = cp.empty((nb, 2, dim))
-        self._f("grid", "bbox_partial")((nb,), (256,), (np.int64(n), x, part))
-        part = part.get()
-        xmin, xmax = part[:, 0].min(axis=0), part[:, 1].max(axis=0)
         cell = self.h_search / self.nsub
+        outside = None
+        if box is not None:
+            xmin, xmax = (np.asarray(b, np.float64) for b in box)
+            if not np.all(np.floor((xmax - xmin) / cell) < MAX_CELLS_PER_AXIS):
+                box = None  # (the read box decides whether the particles span too many)
+        if box is not None:
+            outside = (~((x >= cp.asarray(xmin)) & (x <= cp.asarray(xmax)))).sum(dtype=np.int64)
+        else:
+            part = self._bbox_partial(x).get()
+            xmin, xmax = part[:, 0].min(axis=0), part[:, 1].max(axis=0)
         nc = np.floor((xmax - xmin) / cell).astype(np.int64) + 1
         if np.any(nc > MAX_CELLS_PER_AXIS):
             raise RuntimeError(f"particles span {int(nc.max())} cells of size H/{self.nsub} "
@@ -451,17 +500,73 @@ class GPUBackend:
         self._launch("grid", f"mark_cells_{sfx}", n, np.int64(n), skey, flag)
         scan = cp.cumsum(flag, dtype=cp.int32)
         del flag
-        ncell = int(scan[-1])
         scell = cp.empty(n, cp.int32)
-        ukey = cp.empty(ncell, kdt)
-        cstart = cp.empty(ncell + 1, cp.int32)
-        self._launch("grid", f"cell_table_{sfx}", n, np.int64(n), np.int64(ncell), skey, scan,
+        if ncell_cap == "auto":
+            ncell_cap = self._ncell_capacity(cell, n)
+        if ncell_cap is None:
+            ncell = ncell_dev = int(scan[-1])
+            self._ncell_last = (ncell, cell, n)
+            ukey = cp.empty(ncell, kdt)
+            cstart = cp.empty(ncell + 1, cp.int32)
+        else:  # the tables' unused tail: empty cells (grid.cu, cell_table)
+            ncell, ncell_dev = None, scan[-1]
+            cap = max(1, min(int(ncell_cap), n))
+            ukey = cp.full(cap, np.iinfo(kdt).max, kdt)
+            cstart = cp.full(cap + 1, n, cp.int32)
+        ntab = int(ukey.shape[0])
+        self._launch("grid", f"cell_table_{sfx}", n, np.int64(n), np.int64(ntab), skey, scan,
                      scell, ukey, cstart)
         del skey, scan
-        ranges = cp.empty((ncell, self.nrows, 2), cp.int32)
-        self._launch("grid", f"cell_ranges_{sfx}", ncell * self.nrows, np.int64(ncell), ukey,
+        ranges = cp.empty((ntab, self.nrows, 2), cp.int32)
+        self._launch("grid", f"cell_ranges_{sfx}", ntab * self.nrows, np.int64(ntab), ukey,
                      cstart, *nc3, ranges)
-        self.grid = GPUGrid(self, order, scell, ranges, xmin, n, n_owned)
+        self.grid = GPUGrid(self, order, scell, ranges, xmin, n, n_owned, ncell, ncell_dev,
+                            outside)
+        self.grid.cell = cell
+
+    def _ncell_capacity(self, cell, n):
+        """Cell tables' capacity from the last grid's count (None: none yet, read it):
+        scaled to this cell size and particle count, + 10 % + 256, at most n."""
+        if self._ncell_last is None:
+            return None
+        c0, cell0, n0 = self._ncell_last
+        grow = max(1.0, (cell0 / cell) ** self.dim) * max(1.0, n / max(n0, 1))
+        return min(n, int(math.ceil(1.1 * c0 * grow)) + 256)
+
+    def tail_values(self) -> dict:
+        """Device scalars an evaluation's one host read takes along where the backend
+        defers its own (``defer_reads``): the occupied cells' count beside a capacity,
+        particles outside a predicted box, the longest neighbour list."""
+        g, out = self.grid, {}
+        if g is None:
+            return out
+        if g.ncell is None:
+            out["ncell"] = g.ncell_dev
+        if g.outside is not None:
+            out["outside"] = g.outside
+        if self._list_max_dev is not None:
+            out["list_max"] = self._list_max_dev
+        return out
+
+    def tail_read(self, vals) -> tuple:
+        """The host values of tail_values. Returns (cells, box): True where the cell
+        tables were too small / a particle lay outside the predicted box, so that the
+        grid and all that used it are wrong and the evaluation must be redone (with
+        the count read, and the box read where it failed)."""
+        g = self.grid
+        if "list_max" in vals:
+            self.list_max = int(vals["list_max"])
+            self._list_max_dev = None
+        cells = box = False
+        if "ncell" in vals:
+            ncell = int(vals["ncell"])
+            cells = ncell > g.ranges.shape[0]
+            self._ncell_last = (ncell, g.cell, g.n)
+            if not cells:
+                g.ncell = ncell
+        if "outside" in vals:
+            box = int(vals["outside"]) > 0
+        return cells, box
 
     def _list_capacity(self, n) -> int:
         """Entries per particle of the next neighbour lists (0: none): the longest
@@ -529,7 +634,10 @@ class GPUBackend:
         del Hs
         g.lists, g.lcount, g.K = lists, lcount, K
         if K:
-            self.list_max = int(lcount.max()) if g.n else 0
+            if self.defer_reads:  # read with the evaluation's checks (tail_values)
+                self._list_max_dev = lcount.max() if g.n else cp.zeros((), cp.int32)
+            else:
+                self.list_max = int(lcount.max()) if g.n else 0
             self.list_k = K
         for name, dev in (("rho", rho), ("H", H), ("zeta", zeta)):
             self._write_back(ps, name, dev, n)

@@ -78,34 +78,40 @@ extern "C" __global__ void mark_cells_i64(i64 n, const i64* skey, int* flag)
 }
 
 template <typename K>
-__device__ __forceinline__ void cell_table_impl(i64 n, i64 ncell, const K* __restrict__ skey,
+__device__ __forceinline__ void cell_table_impl(i64 n, i64 ncap, const K* __restrict__ skey,
                                                 const int* __restrict__ scan,
                                                 int* __restrict__ scell, K* __restrict__ ukey,
                                                 int* __restrict__ cstart)
 {
+    // ncap: entries of ukey (cstart: ncap + 1), at least the occupied cells scan[n-1]
+    // when the host read that count; otherwise a capacity from the last grid, ukey
+    // pre-filled with a key above every cell's and cstart with n (the tables' unused
+    // tail then holds empty cells). Where the count exceeds ncap nothing is written
+    // past the tables and scell stays within them: the grid is wrong but every later
+    // read stays in bounds, and the driver redoes it (GPUBackend.tail_read).
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     if (t >= n)
         return;
     const int c = scan[t] - 1;  // inclusive scan of the start flags
-    scell[t] = c;
-    if (t == 0 || skey[t] != skey[t - 1]) {
+    scell[t] = c < ncap ? c : (int)(ncap - 1);
+    if (c < ncap && (t == 0 || skey[t] != skey[t - 1])) {
         ukey[c] = skey[t];
         cstart[c] = (int)t;
     }
-    if (t == 0)
-        cstart[ncell] = (int)n;
+    if (t == n - 1 && c < ncap)
+        cstart[c + 1] = (int)n;
 }
 
-extern "C" __global__ void cell_table_i32(i64 n, i64 ncell, const int* skey, const int* scan,
+extern "C" __global__ void cell_table_i32(i64 n, i64 ncap, const int* skey, const int* scan,
                                           int* scell, int* ukey, int* cstart)
 {
-    cell_table_impl<int>(n, ncell, skey, scan, scell, ukey, cstart);
+    cell_table_impl<int>(n, ncap, skey, scan, scell, ukey, cstart);
 }
 
-extern "C" __global__ void cell_table_i64(i64 n, i64 ncell, const i64* skey, const int* scan,
+extern "C" __global__ void cell_table_i64(i64 n, i64 ncap, const i64* skey, const int* scan,
                                           int* scell, i64* ukey, int* cstart)
 {
-    cell_table_impl<i64>(n, ncell, skey, scan, scell, ukey, cstart);
+    cell_table_impl<i64>(n, ncap, skey, scan, scell, ukey, cstart);
 }
 
 template <typename K>
