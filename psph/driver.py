@@ -1151,14 +1151,16 @@ class Simulation:
         self.balance_log.append(entry)
 
     def _fluid_add(self, arr, fl, inc) -> None:
-        """arr[fl] += inc[fl], the same values; without the boolean index when every
-        particle is fluid (on the GPU a mask index is a scan and a host sync)."""
+        """arr[fl] += inc[fl], the same values, without a boolean index (on the GPU a
+        mask index is a scan and a host sync)."""
         if self.all_fluid:
             arr += inc
-        elif array_module(arr) is np:  # numpy: the same sums without the gathers
-            np.add(arr, inc, out=arr, where=fl if arr.ndim == 1 else fl[:, None])
-        else:
-            arr[fl] += inc[fl]
+            return
+        where = fl if arr.ndim == 1 else fl[:, None]
+        if array_module(arr) is np:  # the same sums without the gathers
+            np.add(arr, inc, out=arr, where=where)
+        else:  # (a boolean index would be a host synchronisation per call)
+            array_module(arr).copyto(arr, arr + inc, where=where)
 
     def _leapfrog(self, dt):
         ps = self.ps

@@ -270,14 +270,19 @@ def test_host_reads_per_step():
     if not hasattr(cupy, "HOST_READS"):
         pytest.skip("counts host reads on the simulated GPU only (PSPH_CUDA_SIM=1)")
     per_step = {}
-    for h_mode, bound in (("adaptive", 1), ("fixed", 1)):
+    cases = (("sphere", "adaptive", {"n_particles": "3000"}, (0.02, 0.08)),
+             ("sphere", "fixed", {"n_particles": "3000"}, (0.02, 0.08)),
+             # frozen wall particles: the integrator's fluid-only updates read nothing
+             ("sod", "adaptive", {"n_sph": "400"}, (0.004, 0.012)))
+    for scene, h_mode, sets, t_ends in cases:
+        bound = 1
         counts = []
-        for t_end in (0.02, 0.08):
+        for t_end in t_ends:
             from psph.config import resolve
             from psph.driver import Simulation
             from psph.scenes import get_scene
-            cls = get_scene("sphere")
-            cfg = resolve(cls, {}, {"progress": "false", "mood": "false", "n_particles": "3000",
+            cls = get_scene(scene)
+            cfg = resolve(cls, {}, {"progress": "false", "mood": "false", **sets,
                                     "t_end": str(t_end), "snap_dt": "10", "h_mode": h_mode})
             sim = Simulation(cls(cfg), cfg, backend="gpu")
             cupy.HOST_READS = []
@@ -288,8 +293,8 @@ def test_host_reads_per_step():
                 cupy.HOST_READS = None
         (s1, r1), (s2, r2) = counts
         assert s2 > s1
-        per_step[h_mode] = (r2 - r1) / (s2 - s1)
-        assert per_step[h_mode] <= bound, (h_mode, per_step)
+        per_step[f"{scene} {h_mode}"] = (r2 - r1) / (s2 - s1)
+        assert per_step[f"{scene} {h_mode}"] <= bound, per_step
     REPORT["host reads per step (simulated)"] = per_step
 
 
