@@ -639,7 +639,7 @@ class Simulation:
             self._kept_bad = int(got.get("kept_bad", 0))
             if "box" in got:
                 self._box_terms = got["box"].reshape(3, 2, ps.dim)
-        self.dt_next = self._dt_from({k[3:]: got["dt:" + k] for k in terms})
+        self.dt_next = self._dt_from({k: got["dt:" + k] for k in terms})
         return None
 
     @staticmethod

@@ -114,7 +114,8 @@ def test_sod_gpu_equals_cpu(scheme):
     assert max(pd.values()) < F64_PARTICLE_TOL, pd
 
 
-SPHERE = dict(n_particles=4000, t_end=0.2, kernel="C4O2", scheme="KD")
+# dt above the Courant step: the device path's time step limits bind (steps asserted)
+SPHERE = dict(n_particles=4000, t_end=0.2, kernel="C4O2", scheme="KD", dt=0.1)
 SPHERE_KEYS = ("R_sph_rel_err", "L1_vr_rel", "L1_rho_rel_xi08")
 
 
@@ -131,6 +132,7 @@ def test_small_sphere_gpu_equals_cpu(h_mode):
     sg, fg = simulate("sphere", "gpu", **SPHERE, **extra)
     sc, fc = simulate("sphere", "cpu", **SPHERE, **extra)
     assert sg["failed"] is None and sg["steps"] == sc["steps"]
+    assert sc["steps"] >= 3 * SPHERE["t_end"] / SPHERE["dt"], sc["steps"]  # Courant-limited
     md = metric_diff(sg["metrics"], sc["metrics"], SPHERE_KEYS)
     pd = particle_diff(fg, fc)
     REPORT[f"driver sphere {h_mode} float64"] = {"metrics": md, "particles": pd}
@@ -229,6 +231,15 @@ def test_device_tail_equals_the_host_checks(h_mode):
     ps.de[:n] = cupy.asarray(rng.normal(size=n))
     diag = {"vsig": cupy.asarray(rng.uniform(0.5, 2.0, n)), "S": ps.rho[:n] * 0.5,
             "fallback": cupy.asarray((rng.uniform(size=n) < 0.3).astype(np.uint8))}
+    # each limit in turn the one that binds (a lost or misread term gives cfg.dt)
+    for scale_v, scale_a, ce in ((1e3, 1.0, 0.0), (1.0, 1e6, 0.0), (1.0, 1.0, 1e-6)):
+        sim.cfg = sim.cfg.replace(c_e=ce)
+        d = dict(diag, vsig=diag["vsig"] * scale_v)
+        ps.dv[:n] *= scale_a
+        sim._device_tail(d)
+        assert sim.dt_next == sim._dt(d) < 0.5 * sim.cfg.dt, (scale_v, scale_a, ce)
+        ps.dv[:n] /= scale_a
+    sim.cfg = sim.cfg.replace(c_e=0.3)
     f0, e0 = sim.fallback_count, sim.fluid_evals
     sim._device_tail(diag)
     assert sim.dt_next == sim._dt(diag)
