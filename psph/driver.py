@@ -608,17 +608,18 @@ class Simulation:
         for k, f in zip(parts, flat):
             got[k] = float(vals[at]) if f.size == 1 and k != "box" else vals[at:at + f.size]
             at += f.size
-        if grid:
+        cells = box_bad = False
+        if grid:  # (a rank's own: none without particles or before its first count)
             cells, box_bad = b.tail_read({k: got["grid:" + k] for k in grid})
-            redo = cells or box_bad
-            if self.comm.size > 1:  # a redo exchanges halos again: every rank alike
-                redo = bool(self.comm.allreduce(int(redo), "max"))
-            if redo:
-                self.grid_redos += 1
-                self._exact_cells = True
-                if box_bad:
-                    self._box = None
-                return "grid"
+        redo = cells or box_bad
+        if self.comm.size > 1:  # a redo exchanges halos again: every rank alike
+            redo = bool(self.comm.allreduce(int(redo), "max"))
+        if redo:
+            self.grid_redos += 1
+            self._exact_cells = True
+            if box_bad:
+                self._box = None
+            return "grid"
         if st is not None:
             counts = (int(got["n_wider"]), int(got["n_stuck"]), int(got["iters"]))
             if self.comm.allreduce(int(counts[0] > 0 or counts[1] > 0), "max"):

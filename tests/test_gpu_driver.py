@@ -182,6 +182,40 @@ def test_two_ranks_share_one_gpu():
     assert max(pd.values()) < 1e-12, pd
 
 
+@pytest.mark.mpi(min_size=2)
+@pytest.mark.parametrize("h_mode", ["fixed", "adaptive"])
+def test_a_rank_without_particles(h_mode):
+    """A rank that owns nothing (cuts moved past every particle) takes part in every
+    collective of the device path (the grid's redo decision included: its own deferred
+    grid values are none) and the run goes on; the particles equal one rank's."""
+    from psph.config import resolve
+    from psph.driver import Simulation
+    from psph.parallel.comm import MPIComm, SerialComm
+    from psph.scenes import get_scene
+    cls = get_scene("sphere")
+
+    def run(comm, cuts):
+        cfg = resolve(cls, {}, {"progress": "false", "mood": "false", "n_particles": "300",
+                                "t_end": "1", "snap_dt": "10", "h_mode": h_mode})
+        sim = Simulation(cls(cfg), cfg, comm=comm, backend="gpu")
+        if cuts:  # every particle to rank 0 at the next migration
+            sim.domain.set_cuts(np.array([-np.inf] + [1e6] * (comm.size - 1) + [np.inf]))
+        for _ in range(3):
+            sim.step(sim.dt_next)
+        ps = sim.ps.host_copy()
+        n = ps.n_owned
+        return {k: np.array(getattr(ps, k)[:n]) for k in ("id", "x", "v", "rho", "e", "p")}
+
+    comm = MPIComm()
+    par = run(comm, cuts=True)
+    if comm.rank:
+        assert len(par["id"]) == 0
+    merged = {k: np.concatenate([p[k] for p in comm.allgather(par)]) for k in par}
+    ser = run(SerialComm(), cuts=False)
+    pd = particle_diff(merged, ser)
+    assert max(pd.values()) < 1e-12, pd
+
+
 def test_float32_within_tolerance():
     s32, _ = simulate("sod", "gpu", scheme="KD", gpu_dtype="float32")
     s64, _ = simulate("sod", "cpu", scheme="KD")

@@ -504,20 +504,23 @@ class GPUBackend:
         if ncell_cap == "auto":
             ncell_cap = self._ncell_capacity(cell, n)
         if ncell_cap is None:
-            ncell = ncell_dev = int(scan[-1])
+            ncell = ncell_dev = ntab = int(scan[-1])
             self._ncell_last = (ncell, cell, n)
-            ukey = cp.empty(ncell, kdt)
-            cstart = cp.empty(ncell + 1, cp.int32)
-        else:  # the tables' unused tail: empty cells (grid.cu, cell_table)
-            ncell, ncell_dev = None, scan[-1]
-            cap = max(1, min(int(ncell_cap), n))
-            ukey = cp.full(cap, np.iinfo(kdt).max, kdt)
-            cstart = cp.full(cap + 1, n, cp.int32)
-        ntab = int(ukey.shape[0])
+            ukey = cp.empty(ntab, kdt)
+            cstart = cp.empty(ntab + 1, cp.int32)
+            spare = 0
+        else:  # unused rows: empty cells; + a spare row (grid.cu, cell_table)
+            ncell, ncell_dev = None, scan[-1].copy()  # (a view would keep scan alive)
+            ntab = max(1, min(int(ncell_cap), n))
+            ukey = cp.full(ntab, np.iinfo(kdt).max, kdt)
+            cstart = cp.full(ntab + 1, n, cp.int32)
+            spare = 1
         self._launch("grid", f"cell_table_{sfx}", n, np.int64(n), np.int64(ntab), skey, scan,
                      scell, ukey, cstart)
         del skey, scan
-        ranges = cp.empty((ntab, self.nrows, 2), cp.int32)
+        ranges = cp.empty((ntab + spare, self.nrows, 2), cp.int32)
+        if spare:
+            ranges[ntab] = 0
         self._launch("grid", f"cell_ranges_{sfx}", ntab * self.nrows, np.int64(ntab), ukey,
                      cstart, *nc3, ranges)
         self.grid = GPUGrid(self, order, scell, ranges, xmin, n, n_owned, ncell, ncell_dev,
@@ -560,7 +563,7 @@ class GPUBackend:
         cells = box = False
         if "ncell" in vals:
             ncell = int(vals["ncell"])
-            cells = ncell > g.ranges.shape[0]
+            cells = ncell > g.ranges.shape[0] - 1  # (less the spare row)
             self._ncell_last = (ncell, g.cell, g.n)
             if not cells:
                 g.ncell = ncell

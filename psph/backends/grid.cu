@@ -83,17 +83,18 @@ __device__ __forceinline__ void cell_table_impl(i64 n, i64 ncap, const K* __rest
                                                 int* __restrict__ scell, K* __restrict__ ukey,
                                                 int* __restrict__ cstart)
 {
-    // ncap: entries of ukey (cstart: ncap + 1), at least the occupied cells scan[n-1]
-    // when the host read that count; otherwise a capacity from the last grid, ukey
-    // pre-filled with a key above every cell's and cstart with n (the tables' unused
-    // tail then holds empty cells). Where the count exceeds ncap nothing is written
-    // past the tables and scell stays within them: the grid is wrong but every later
-    // read stays in bounds, and the driver redoes it (GPUBackend.tail_read).
+    // ncap: rows of the cell tables, at least the occupied cells scan[n-1] when the
+    // host read that count; otherwise a capacity from the last grid, ukey pre-filled
+    // with a key above every cell's and cstart with n (the unused rows are empty
+    // cells), and one spare row ncap whose range is empty. Where the count exceeds
+    // ncap nothing is written past the tables and the particles of the cells beyond
+    // go to the spare row (no neighbours: the wrong grid costs O(n), every later read
+    // stays in bounds), and the driver redoes the evaluation (GPUBackend.tail_read).
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     if (t >= n)
         return;
     const int c = scan[t] - 1;  // inclusive scan of the start flags
-    scell[t] = c < ncap ? c : (int)(ncap - 1);
+    scell[t] = c < ncap ? c : (int)ncap;
     if (c < ncap && (t == 0 || skey[t] != skey[t - 1])) {
         ukey[c] = skey[t];
         cstart[c] = (int)t;
