@@ -216,6 +216,26 @@ def test_a_rank_without_particles(h_mode):
     assert max(pd.values()) < 1e-12, pd
 
 
+@pytest.mark.mpi(min_size=2)
+def test_grid_redo_on_two_ranks(monkeypatch):
+    """Cell tables too small on rank 0 only: every rank redoes the evaluation with it
+    (the halos are exchanged again), and the run equals one rank's to 1e-12."""
+    from psph.backends.gpu import GPUBackend
+    from psph.parallel.comm import MPIComm, SerialComm
+    comm = MPIComm()
+    real = GPUBackend._ncell_capacity
+    monkeypatch.setattr(GPUBackend, "_ncell_capacity", lambda self, cell, n: (
+        1 if comm.rank == 0 else real(self, cell, n)))
+    sets = dict(SPHERE, h_mode="adaptive", t_end=0.1)
+    s, par = simulate("sphere", "gpu", comm=comm, **sets)
+    monkeypatch.undo()
+    assert s["failed"] is None and s["grid_redos"] >= s["steps"]
+    merged = {k: np.concatenate([p[k] for p in comm.allgather(par)]) for k in par}
+    _, ser = simulate("sphere", "gpu", comm=SerialComm(), **sets)
+    pd = particle_diff(merged, ser)
+    assert max(pd.values()) < 1e-12, pd
+
+
 def test_float32_within_tolerance():
     s32, _ = simulate("sod", "gpu", scheme="KD", gpu_dtype="float32")
     s64, _ = simulate("sod", "cpu", scheme="KD")
