@@ -173,6 +173,7 @@ class Simulation:
         self._box = None        # the predicted box of the evaluation under way
         self._exact_cells = False  # the redo of a grid whose cell tables were too small
         self._kept_bad = None
+        self._kept = None  # the kept v, e the device tail formed for the corrector
         self.grid_redos = 0  # device path: evaluations redone as their grid was wrong
         if self.device_checks:
             self.backend.defer_reads = True
@@ -593,15 +594,14 @@ class Simulation:
             parts.update(zip(("n_wider", "n_stuck", "iters"), self._closure_counts(st)))
         grid = b.tail_values()
         parts.update({"grid:" + k: v for k, v in grid.items()})
+        kept = None
         if kick is not None and n:
-            # the corrector's e and v (the same operations as _leapfrog's _fluid_add)
-            e_kept = ps.e[:n] + kick * (ps.de[:n] - old[1])
-            parts["kept_bad"] = (fluid & ~(e_kept > 0)).sum(dtype=np.int64)
+            # the corrector's v and e, formed here once (_leapfrog takes them over)
+            kept = (self._kicked(ps.v[:n], fluid, kick * (ps.dv[:n] - old[0])),
+                    self._kicked(ps.e[:n], fluid, kick * (ps.de[:n] - old[1])))
+            parts["kept_bad"] = (fluid & ~(kept[1] > 0)).sum(dtype=np.int64)
             if self.comm.size == 1:
-                v = ps.v[:n] + kick * (ps.dv[:n] - old[0])
-                if not self.all_fluid:
-                    v = xp.where(fluid[:, None], v, ps.v[:n])
-                parts["box"] = b.box_terms(ps.x[:n], v, ps.dv[:n])
+                parts["box"] = b.box_terms(ps.x[:n], kept[0], ps.dv[:n])
         flat = [xp.asarray(v, dtype=np.float64).reshape(-1) for v in parts.values()]
         vals = to_host(xp.concatenate(flat))
         got, at = {}, 0
@@ -638,6 +638,7 @@ class Simulation:
             self._h_local = (got["h_max"], got["h_sum"], n) if n else (0.0, 0.0, 0)
         if kick is not None:
             self._kept_bad = int(got.get("kept_bad", 0))
+            self._kept = kept
             if "box" in got:
                 self._box_terms = got["box"].reshape(3, 2, ps.dim)
         self.dt_next = self._dt_from({k: got["dt:" + k] for k in terms})
@@ -1128,7 +1129,7 @@ class Simulation:
     def _restore_state(self, saved) -> None:
         arrays, n, self.t, self.step_no, self.dt_next, cuts, n_bal = saved
         self._h_local = None  # the H_a statistics are those of the state left
-        self._box_terms = self._box = self._kept_bad = None  # (likewise)
+        self._box_terms = self._box = self._kept_bad = self._kept = None  # (likewise)
         for k, a in arrays.items():
             setattr(self.ps, k, a.copy())
         self.ps.n_owned = n
@@ -1163,6 +1164,13 @@ class Simulation:
         else:  # (a boolean index would be a host synchronisation per call)
             array_module(arr).copyto(arr, arr + inc, where=where)
 
+    def _kicked(self, arr, fl, inc):
+        """A new array with _fluid_add's values: arr + inc on fluid rows, arr on the
+        others."""
+        if self.all_fluid:
+            return arr + inc
+        return array_module(arr).where(fl if arr.ndim == 1 else fl[:, None], arr + inc, arr)
+
     def _leapfrog(self, dt):
         ps = self.ps
         n = ps.n_owned
@@ -1179,11 +1187,16 @@ class Simulation:
         self._fluid_add(x, fl, 0.5 * dt * dt * a)
         self._fluid_add(v, fl, dt * a)
         self._fluid_add(e, fl, dt * de)
+        self._kept = None
         try:
             a_old, de_old = self.evaluate(migrate=True, kick=0.5 * dt)
         finally:
             self._box = None
         n = ps.n_owned
+        kept, self._kept = self._kept, None
+        if kept is not None:  # the device tail formed them (the same operations)
+            ps.v[:n], ps.e[:n] = kept
+            return
         fl = ps.kind[:n] == FLUID
         self._fluid_add(ps.v[:n], fl, 0.5 * dt * (ps.dv[:n] - a_old))
         self._fluid_add(ps.e[:n], fl, 0.5 * dt * (ps.de[:n] - de_old))
