@@ -309,11 +309,13 @@ class Simulation:
         return ps
 
     # -- one right-hand-side evaluation ----------------------------------------------
-    def evaluate(self, migrate: bool, kick=None):
+    def evaluate(self, migrate: bool, kick=None, final=False):
         """Run the stages of one evaluation (see module doc). Returns the previous dv,
         de of the owned particles (as they stand after migration). ``kick``: the
-        leapfrog's corrector factor dt/2 that follows (the device path checks the kept
-        e and forms the next grid's box terms with the evaluation's read)."""
+        leapfrog's corrector factor dt/2 that follows; ``final``: the state evaluated
+        is the step's kept one (rk2's second evaluation). With either, the device path
+        checks the kept e and forms the next grid's box terms with the evaluation's
+        read."""
         ps, b, d, T = self.ps, self.backend, self.domain, self.timers
         if migrate:
             with T("migrate"):
@@ -356,7 +358,7 @@ class Simulation:
             # device: the closure's counts come with the evaluation's one read; a closure
             # that needs a wider search (rare after the first steps) redoes it from there
             with T("dt"):
-                again = self._device_tail(diag, st, width, last, old, kick)
+                again = self._device_tail(diag, st, width, last, old, kick, final)
             if again is None:
                 break
             ps.drop_halos()
@@ -562,7 +564,8 @@ class Simulation:
             return s + f"dv = {to_host(ps.dv[i])}, de = {float(ps.de[i]):.6g}"
         return what
 
-    def _device_tail(self, diag, st=None, width=None, last=False, old=None, kick=None):
+    def _device_tail(self, diag, st=None, width=None, last=False, old=None, kick=None,
+                     final=False):
         """The end of an evaluation on a device backend (mood off): the state checks
         (_check_state), the rhs checks and fallback counters (_check_rhs), the time
         step's reductions (_dt) and the next search radius's H_a statistics, formed on
@@ -574,7 +577,8 @@ class Simulation:
         evaluation's). Taken along: the closure's counts (with ``st``), the backend's
         deferred grid checks and longest list (tail_values), and with the leapfrog's
         ``kick`` (dt/2, ``old`` = the dv, de before the evaluation) the kept e's check
-        (_check_kept) and the next grid's box terms (_predict_box, one rank).
+        (_check_kept) and the next grid's box terms (_predict_box, one rank); with
+        ``final`` (rk2: the state evaluated is the kept one) the same from the state.
         Returns None, or "grid" (the grid was wrong: redo this closure; checked before
         anything that used it) or "wider" (a closure needs a wider search or did not
         converge: _closure_wider decided as on the host path)."""
@@ -599,6 +603,9 @@ class Simulation:
             # the corrector's v and e, formed here once (_leapfrog takes them over)
             kept = (self._kicked(ps.v[:n], fluid, kick * (ps.dv[:n] - old[0])),
                     self._kicked(ps.e[:n], fluid, kick * (ps.de[:n] - old[1])))
+        elif final and n:
+            kept = (ps.v[:n], ps.e[:n])
+        if (kick is not None or final) and n:
             parts["kept_bad"] = (fluid & ~(kept[1] > 0)).sum(dtype=np.int64)
             if self.comm.size == 1:
                 parts["box"] = b.box_terms(ps.x[:n], kept[0], ps.dv[:n])
@@ -636,9 +643,9 @@ class Simulation:
             # (one rank only: under MPI the next migration reorders the sum's terms, and
             # the host path sums after it; the max would be exact, the float sum is not)
             self._h_local = (got["h_max"], got["h_sum"], n) if n else (0.0, 0.0, 0)
-        if kick is not None:
+        if kick is not None or final:
             self._kept_bad = int(got.get("kept_bad", 0))
-            self._kept = kept
+            self._kept = kept if kick is not None else None
             if "box" in got:
                 self._box_terms = got["box"].reshape(3, 2, ps.dim)
         self.dt_next = self._dt_from({k: got["dt:" + k] for k in terms})
@@ -1171,18 +1178,28 @@ class Simulation:
             return arr + inc
         return array_module(arr).where(fl if arr.ndim == 1 else fl[:, None], arr + inc, arr)
 
+    def _step_box(self, dt):
+        """The device path's grid box for this step's evaluations (one rank; else
+        None): predicted from the min and max of x, v, dv at the step's start (read
+        with the last step's checks; formed from the state after a start, a restart or
+        a retry: the same values). x + dt v + dt^2/2 a lies within it, and so do the
+        leapfrog's drift and both of rk2's evaluations (x + dt v, then + dt^2/2 a)."""
+        box = None
+        if self.device_checks and self.comm.size == 1:
+            ps, n = self.ps, self.ps.n_owned
+            if self._box_terms is None:
+                self._box_terms = to_host(self.backend.box_terms(ps.x[:n], ps.v[:n],
+                                                                 ps.dv[:n]))
+            box = self._predict_box(self._box_terms, dt)
+        self._box_terms = None
+        return box
+
     def _leapfrog(self, dt):
         ps = self.ps
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
         x, v, e, a, de = ps.x[:n], ps.v[:n], ps.e[:n], ps.dv[:n], ps.de[:n]
-        if self.device_checks and self.comm.size == 1:
-            # the grid's box predicted from x, v, dv (read with the last step's checks;
-            # formed from the state after a start, a restart or a retry: the same values)
-            if self._box_terms is None:
-                self._box_terms = to_host(self.backend.box_terms(x, v, a))
-            self._box = self._predict_box(self._box_terms, dt)
-        self._box_terms = None
+        self._box = self._step_box(dt)
         x += dt * v  # frozen particles drift with their constant velocity
         self._fluid_add(x, fl, 0.5 * dt * dt * a)
         self._fluid_add(v, fl, dt * a)
@@ -1205,19 +1222,28 @@ class Simulation:
         ps = self.ps
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
+        box = self._step_box(dt)  # (both evaluations' positions lie within it)
         ps.x[:n] += dt * ps.v[:n]  # y1 = y0 + dt f(y0)
         self._fluid_add(ps.v[:n], fl, dt * ps.dv[:n])
         self._fluid_add(ps.e[:n], fl, dt * ps.de[:n])
         # f(y1), after migration: a particle that drifted past a cut is evaluated by
         # its new rank with all its neighbours; f(y0) travels with it in dv, de
-        a0, de0 = self.evaluate(migrate=True)
+        self._box = box
+        try:
+            a0, de0 = self.evaluate(migrate=True)
+        finally:
+            self._box = None
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
         # y = y1 + dt/2 (f(y1) - f(y0)); x: v1 - v0 = dt a0
         self._fluid_add(ps.x[:n], fl, 0.5 * dt * dt * a0)
         self._fluid_add(ps.v[:n], fl, 0.5 * dt * (ps.dv[:n] - a0))
         self._fluid_add(ps.e[:n], fl, 0.5 * dt * (ps.de[:n] - de0))
-        self.evaluate(migrate=True)
+        self._box = box
+        try:
+            self.evaluate(migrate=True, final=True)
+        finally:
+            self._box = None
 
     # -- diagnostics ----------------------------------------------------------------
     def totals(self) -> dict:

@@ -330,17 +330,20 @@ def test_host_reads_per_step():
     checks, time step, closure counts, the grid's deferred checks (predicted box, cell
     tables' capacity), the kept state's check and the next box's terms (the issue asks
     <= 2). Before the checks were batched: 16 and 11; before the grid's reads were
-    deferred: 4 and 4."""
+    deferred: 4 and 4. An rk2 step (two evaluations) reads twice (5 before its box was
+    predicted and its kept check taken along)."""
     import cupy
     if not hasattr(cupy, "HOST_READS"):
         pytest.skip("counts host reads on the simulated GPU only (PSPH_CUDA_SIM=1)")
     per_step = {}
     cases = (("sphere", "adaptive", {"n_particles": "3000"}, (0.02, 0.08)),
              ("sphere", "fixed", {"n_particles": "3000"}, (0.02, 0.08)),
+             ("sphere", "adaptive", {"n_particles": "3000", "integrator": "rk2"},
+              (0.02, 0.08)),
              # frozen wall particles: the integrator's fluid-only updates read nothing
              ("sod", "adaptive", {"n_sph": "400"}, (0.004, 0.012)))
     for scene, h_mode, sets, t_ends in cases:
-        bound = 1
+        bound = 2 if sets.get("integrator") == "rk2" else 1
         counts = []
         for t_end in t_ends:
             from psph.config import resolve
@@ -358,8 +361,9 @@ def test_host_reads_per_step():
                 cupy.HOST_READS = None
         (s1, r1), (s2, r2) = counts
         assert s2 > s1
-        per_step[f"{scene} {h_mode}"] = (r2 - r1) / (s2 - s1)
-        assert per_step[f"{scene} {h_mode}"] <= bound, per_step
+        name = f"{scene} {h_mode} {sets.get('integrator', 'leapfrog')}"
+        per_step[name] = (r2 - r1) / (s2 - s1)
+        assert per_step[name] <= bound, per_step
     REPORT["host reads per step (simulated)"] = per_step
 
 
@@ -389,7 +393,7 @@ def _sphere_run(monkeypatch, box=None, cap=None, **sets):
 @pytest.mark.parametrize("integrator", ["leapfrog", "rk2"])
 def test_grid_redo_gives_the_read_grid(monkeypatch, integrator):
     """The device path builds the grid without host reads (the box predicted from the
-    last step, leapfrog only; the cell tables' capacity from the last count) and checks
+    step's start; the cell tables' capacity from the last count) and checks
     both with the evaluation's read. A box that misses a particle or tables too small
     must be found and the evaluation redone from the same H_a on a grid from read
     values: bit for bit the run that read them back in the first place."""
@@ -402,16 +406,13 @@ def test_grid_redo_gives_the_read_grid(monkeypatch, integrator):
     assert ref["failed"] is None and pred["failed"] is None
     assert ref["grid_redos"] == 0 and pred["grid_redos"] == 0
     assert pred["steps"] == ref["steps"]
-    # a short box: every leapfrog evaluation redone on the read box and count
+    evals = ref["steps"] * (1 if integrator == "leapfrog" else 2)  # + the set-up's
+    # a short box: every evaluation of a step redone on the read box and count
     s, f = _sphere_run(monkeypatch, box="short", integrator=integrator)
-    if integrator == "leapfrog":
-        assert s["grid_redos"] == s["steps"], s["grid_redos"]
-        same(f, f_read)
-    else:  # rk2 reads its box
-        assert s["grid_redos"] == 0
+    assert s["grid_redos"] == evals, (s["grid_redos"], evals)
+    same(f, f_read)
     # tables too small: redone with the count read, on the same (predicted) box
     s, f = _sphere_run(monkeypatch, cap="short", integrator=integrator)
-    evals = s["steps"] * (1 if integrator == "leapfrog" else 2)  # + the set-up's
     assert s["grid_redos"] >= evals, (s["grid_redos"], evals)
     same(f, f_pred)
     # the predicted box against the read one: another cell origin, another sum order
