@@ -218,6 +218,9 @@ RUN_PARAMS = (
     Param("gpu_lists", False, "GPU, h_mode = adaptive: per-particle neighbour lists from the "
           "closure's first pass, walked by its later passes and the rhs (same sums as the "
           "grid walk, fewer candidates; not yet run on a device: off by default)", bool),
+    Param("gpu_fused", True, "GPU: an evaluation's checks, time-step reductions and kept "
+          "state in two fused kernels (psph/backends/step.cu; false: CuPy array "
+          "operations, the same values)", bool),
     Param("cpu_trim", True, "CPU, h_mode = adaptive: rows of cells sorted by x and each "
           "particle's candidates cut to its own reach (the same pairs; sums in x order "
           "within a cell, so equal to the uncut walk to rounding)", bool),

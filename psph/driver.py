@@ -177,6 +177,9 @@ class Simulation:
         self.grid_redos = 0  # device path: evaluations redone as their grid was wrong
         if self.device_checks:
             self.backend.defer_reads = True
+        # the device tail's values from the backend's fused kernels (gpu_fused)
+        self.fused_tail = (self.device_checks and cfg.get("gpu_fused", True)
+                           and hasattr(self.backend, "tail_fused"))
         lo, hi, periodic = scene.box()
         self.domain = Domain(self.comm, scene.dim, lo, hi, periodic, cfg.H)
         self.t = 0.0
@@ -583,32 +586,16 @@ class Simulation:
         anything that used it) or "wider" (a closure needs a wider search or did not
         converge: _closure_wider decided as on the host path)."""
         ps, n, xp, b = self.ps, self.ps.n_owned, self.ps.xp, self.backend
-        bad_state = self._bad_state()
-        ok, fluid = self._rhs_ok(diag)
-        S, fb = diag.get("S"), diag.get("fallback")
-        parts = {"bad_state": bad_state.sum(dtype=np.int64), "bad_rhs": (~ok).sum(dtype=np.int64)}
-        if S is not None and fb is not None:
-            parts["n_fb"] = xp.where(fluid, fb, 0).sum(dtype=np.int64)
-            parts["n_fluid"] = fluid.sum(dtype=np.int64)
-        terms = self._dt_terms(diag)
-        parts.update({"dt:" + k: v for k, v in terms.items()})
-        if self.adaptive and n and self.comm.size == 1:
-            parts["h_max"], parts["h_sum"] = ps.H[:n].max(), ps.H[:n].sum()
-        if st is not None:
-            parts.update(zip(("n_wider", "n_stuck", "iters"), self._closure_counts(st)))
+        S = diag.get("S")
+        if self.fused_tail:
+            parts, kept = self._tail_parts_fused(diag, kick, old, final, st)
+        else:
+            parts, kept = self._tail_parts(diag, kick, old, final)
+            if st is not None:
+                parts.update(zip(("n_wider", "n_stuck", "iters"), self._closure_counts(st)))
+        terms = [k[3:] for k in parts if k.startswith("dt:")]
         grid = b.tail_values()
         parts.update({"grid:" + k: v for k, v in grid.items()})
-        kept = None
-        if kick is not None and n:
-            # the corrector's v and e, formed here once (_leapfrog takes them over)
-            kept = (self._kicked(ps.v[:n], fluid, kick * (ps.dv[:n] - old[0])),
-                    self._kicked(ps.e[:n], fluid, kick * (ps.de[:n] - old[1])))
-        elif final and n:
-            kept = (ps.v[:n], ps.e[:n])
-        if (kick is not None or final) and n:
-            parts["kept_bad"] = (fluid & ~(kept[1] > 0)).sum(dtype=np.int64)
-            if self.comm.size == 1:
-                parts["box"] = b.box_terms(ps.x[:n], kept[0], ps.dv[:n])
         flat = [xp.asarray(v, dtype=np.float64).reshape(-1) for v in parts.values()]
         vals = to_host(xp.concatenate(flat))
         got, at = {}, 0
@@ -634,11 +621,13 @@ class Simulation:
                     return "wider"
             else:
                 self.h_iters = (counts[2], n)
-        self._fail_n(int(got["bad_state"]), lambda: xp.flatnonzero(bad_state), self._what_state)
+        self._fail_n(int(got["bad_state"]), lambda: xp.flatnonzero(self._bad_state()),
+                     self._what_state)
         if "n_fb" in got:
             self.fallback_count += int(got["n_fb"])
             self.fluid_evals += int(got["n_fluid"])
-        self._fail_n(int(got["bad_rhs"]), lambda: xp.flatnonzero(~ok), self._what_rhs(S))
+        self._fail_n(int(got["bad_rhs"]), lambda: xp.flatnonzero(~self._rhs_ok(diag)[0]),
+                     self._what_rhs(S))
         if self.adaptive and self.comm.size == 1:
             # (one rank only: under MPI the next migration reorders the sum's terms, and
             # the host path sums after it; the max would be exact, the float sum is not)
@@ -650,6 +639,61 @@ class Simulation:
                 self._box_terms = got["box"].reshape(3, 2, ps.dim)
         self.dt_next = self._dt_from({k: got["dt:" + k] for k in terms})
         return None
+
+    def _tail_parts(self, diag, kick, old, final):
+        """_device_tail's device values as CuPy array operations: (parts, kept)."""
+        ps, n, b = self.ps, self.ps.n_owned, self.backend
+        ok, fluid = self._rhs_ok(diag)
+        S, fb = diag.get("S"), diag.get("fallback")
+        parts = {"bad_state": self._bad_state().sum(dtype=np.int64),
+                 "bad_rhs": (~ok).sum(dtype=np.int64)}
+        if S is not None and fb is not None:
+            parts["n_fb"] = ps.xp.where(fluid, fb, 0).sum(dtype=np.int64)
+            parts["n_fluid"] = fluid.sum(dtype=np.int64)
+        parts.update({"dt:" + k: v for k, v in self._dt_terms(diag).items()})
+        if self.adaptive and n and self.comm.size == 1:
+            parts["h_max"], parts["h_sum"] = ps.H[:n].max(), ps.H[:n].sum()
+        kept = None
+        if kick is not None and n:
+            # the corrector's v and e, formed here once (_leapfrog takes them over)
+            kept = (self._kicked(ps.v[:n], fluid, kick * (ps.dv[:n] - old[0])),
+                    self._kicked(ps.e[:n], fluid, kick * (ps.de[:n] - old[1])))
+        elif final and n:
+            kept = (ps.v[:n], ps.e[:n])
+        if (kick is not None or final) and n:
+            parts["kept_bad"] = (fluid & ~(kept[1] > 0)).sum(dtype=np.int64)
+            if self.comm.size == 1:
+                parts["box"] = b.box_terms(ps.x[:n], kept[0], ps.dv[:n])
+        return parts, kept
+
+    def _tail_parts_fused(self, diag, kick, old, final, st):
+        """The same values as _tail_parts from the backend's fused kernels
+        (GPUBackend.tail_fused: one pass over the particles); the H_a sum stays a CuPy
+        sum (the host path's, whose order the next search radius must not depend on)."""
+        cfg, ps, n = self.cfg, self.ps, self.ps.n_owned
+        one = self.comm.size == 1
+        courant = (("adaptive" if self.adaptive else "fixed") if cfg.dt_mode == "courant"
+                   else None)
+        kept_on = (kick is not None or final) and n > 0
+        vals, kept = self.backend.tail_fused(
+            ps, diag, s_min_rel=S_MIN_REL, courant=courant, c_e=cfg.c_e > 0,
+            h_max=self.adaptive and one, kick=kick if kept_on else None, old=old,
+            final=final and kept_on, box=one, st=st)
+        parts = {"bad_state": vals["bad_state"], "bad_rhs": vals["bad_rhs"]}
+        if diag.get("S") is not None and diag.get("fallback") is not None:
+            parts["n_fb"], parts["n_fluid"] = vals["n_fb"], vals["n_fluid"]
+        if n:  # (_dt_terms: none without owned particles)
+            names = {"adaptive": ("t_c", "t_f"), "fixed": ("vsig", "amax2")}.get(courant, ())
+            parts.update({"dt:" + k: vals[k] for k in names + (("t_e",) if cfg.c_e > 0 else ())})
+            if self.adaptive and one:
+                parts["h_max"], parts["h_sum"] = vals["h_max"], ps.H[:n].sum()
+        if st is not None:
+            parts.update({k: vals[k] for k in ("n_wider", "n_stuck", "iters")})
+        if kept_on:
+            parts["kept_bad"] = vals["kept_bad"]
+            if one:
+                parts["box"] = vals["box"]
+        return parts, kept
 
     @staticmethod
     def _predict_box(terms, dt):
@@ -1197,13 +1241,16 @@ class Simulation:
     def _leapfrog(self, dt):
         ps = self.ps
         n = ps.n_owned
-        fl = ps.kind[:n] == FLUID
-        x, v, e, a, de = ps.x[:n], ps.v[:n], ps.e[:n], ps.dv[:n], ps.de[:n]
         self._box = self._step_box(dt)
-        x += dt * v  # frozen particles drift with their constant velocity
-        self._fluid_add(x, fl, 0.5 * dt * dt * a)
-        self._fluid_add(v, fl, dt * a)
-        self._fluid_add(e, fl, dt * de)
+        if self.fused_tail:  # the same operations in one kernel
+            self.backend.drift(ps, dt)
+        else:
+            fl = ps.kind[:n] == FLUID
+            x, v, e, a, de = ps.x[:n], ps.v[:n], ps.e[:n], ps.dv[:n], ps.de[:n]
+            x += dt * v  # frozen particles drift with their constant velocity
+            self._fluid_add(x, fl, 0.5 * dt * dt * a)
+            self._fluid_add(v, fl, dt * a)
+            self._fluid_add(e, fl, dt * de)
         self._kept = None
         try:
             a_old, de_old = self.evaluate(migrate=True, kick=0.5 * dt)

@@ -28,7 +28,10 @@ What it cannot show (say so wherever its results are quoted)
   a * b + c unless ``--fmad=false``; here fused only where ``--fmad=true`` and the CPU
   has FMA), races between threads (threads of a block run in turn), warp-synchronous
   code (``__any_sync`` is evaluated for one lane: correct for code that, like
-  common.cuh's compact walk, only uses it to decide when to flush per-lane lists).
+  common.cuh's compact walk, only uses it to decide when to flush per-lane lists;
+  ``warpSize`` is 1 and ``__shfl_xor_sync`` is never reached, so a warp reduction
+  written for any warp size, as step.cu's, reduces one lane: the device's warps of 32
+  are not exercised).
 - Kernels with ``__syncthreads`` are not simulated; a kernel may have a host stand-in
   (:data:`STANDINS`, the grid's bbox_partial), else its launch raises.
 """
@@ -47,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-VERSION = "2"  # part of the cache key: bump when the header or launchers change
+VERSION = "3"  # part of the cache key: bump when the header or launchers change
 __version__ = "simulated (tests/cudasim.py)"
 CACHE = Path(os.environ.get("PSPH_CUDA_SIM_CACHE",
                             Path(tempfile.gettempdir()) / f"psph_cudasim_{os.getuid()}"))
@@ -76,6 +79,12 @@ inline long long __double_as_longlong(double v) { long long i; memcpy(&i, &v, 8)
 inline void __syncthreads() { __sim_error = 1; }
 inline bool __any_sync(unsigned, bool p) { return p; }   // a warp of one lane
 inline bool __all_sync(unsigned, bool p) { return p; }
+static const int warpSize = 1;  // (code correct for any warp size runs as on a device)
+template <typename T> inline T __shfl_xor_sync(unsigned, T v, int) { return v; }
+// IEEE operations that --fmad=true must not contract (volatile: nor may g++)
+inline double __dadd_rn(double a, double b) { volatile double r = a + b; return r; }
+inline double __dsub_rn(double a, double b) { volatile double r = a - b; return r; }
+inline double __dmul_rn(double a, double b) { volatile double r = a * b; return r; }
 inline int min(int a, int b) { return a < b ? a : b; }
 inline int max(int a, int b) { return a > b ? a : b; }
 inline long long min(long long a, long long b) { return a < b ? a : b; }
@@ -412,8 +421,9 @@ def _host_bbox_partial(grid, block, args):
     out[...] = np.inf
     out[:, 1] = -np.inf
     if n:
-        out[0, 0] = x[:n].min(axis=0)
-        out[0, 1] = x[:n].max(axis=0)
+        # fmin, fmax as the kernel: NaN ignored
+        out[0, 0] = np.fmin.reduce(np.asarray(x[:n]), axis=0, initial=np.inf)
+        out[0, 1] = np.fmax.reduce(np.asarray(x[:n]), axis=0, initial=-np.inf)
 
 
 #: kernels with __syncthreads, run on the host instead (name -> f(grid, block, args))
@@ -568,6 +578,8 @@ def get_default_memory_pool():
 # -- cupy.cuda ------------------------------------------------------------------------
 class _Device:
     compute_capability = "90"
+    # (cupy.cuda.Device.attributes; a warp of one lane, see the module doc)
+    attributes = {"WarpSize": 1, "MultiProcessorCount": 4}
 
     def __init__(self, i=0):
         self.id = int(i)

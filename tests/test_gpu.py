@@ -103,7 +103,7 @@ def test_nvrtc_compiles(dim, scheme):
     _need_nvrtc()
     for kernel, av, ac, dt in _compile_cases(dim, scheme):
         srcs = gpu.compile_sources(dim, kernel, scheme, av, ac, dt, arch="sm_90")
-        assert set(srcs) == {"grid", "density", "rhs"}
+        assert set(srcs) == {"grid", "density", "rhs", "step"}
         assert f"#define DIM {dim}" in srcs["rhs"]
     # the other grid and neighbour-walk variants, the av_kernel / df_norm options
     gpu.compile_sources(dim, "C4O4", scheme, True, True, "float64", arch="sm_90", nsub=1,

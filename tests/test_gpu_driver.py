@@ -323,6 +323,108 @@ def test_device_tail_equals_the_host_checks(h_mode):
     assert msgs[0] == msgs[1]
 
 
+def _gpu_sim(scene, **sets):
+    from psph.config import resolve
+    from psph.driver import Simulation
+    from psph.scenes import get_scene
+    cls = get_scene(scene)
+    cfg = resolve(cls, {}, {"progress": "false", "mood": "false",
+                            **{k: str(v) for k, v in sets.items()}})
+    return Simulation(cls(cfg), cfg, backend="gpu")
+
+
+@pytest.mark.parametrize("scene", ["sod", "sphere"])
+def test_fused_tail_equals_array_operations(scene):
+    """GPUBackend.tail_fused (step.cu: the evaluation's checks, time-step reductions,
+    closure counts, kept state and box terms in two kernels) against the same values
+    from CuPy array operations (Simulation._tail_parts), on states with every kind of
+    bad value (NaN, inf, rho, p, e <= 0, S_a = 0, S_a below S_MIN_REL rho, fallback
+    rows, frozen rows, e going negative in the kick) and every switch: counts, maxima,
+    minima, box terms and the kept v, e equal; the dt terms to one rounding (CuPy's
+    sum(axis=1) may add |a|^2's terms in another order). A slot read from the wrong
+    place, a dropped condition or a swapped min/max fails. And the drift kernel
+    against _leapfrog's array operations: equal."""
+    import cupy
+    from psph.config import resolve  # noqa: F401  (the sims below)
+    sets = {"n_sph": 400} if scene == "sod" else {"n_particles": 2000}
+    rng = np.random.default_rng(7)
+    checked = 0
+    for h_mode in ("adaptive", "fixed"):
+        sim = _gpu_sim(scene, h_mode=h_mode, scheme="DF", **sets)
+        assert sim.fused_tail
+        ps, n, d = sim.ps, sim.ps.n_owned, sim.ps.dim
+        kind = ps.kind[:n].get()
+        if scene == "sphere":  # (sod has its frozen walls)
+            kind[rng.uniform(size=n) < 0.1] = 1
+            ps.kind[:n] = cupy.asarray(kind)
+            sim.all_fluid = False
+        fluid = kind == 0
+        for trial in range(4):
+            ps.dv[:n] = cupy.asarray(rng.normal(size=(n, d)) * 10.0 ** rng.uniform(-3, 3))
+            ps.de[:n] = cupy.asarray(rng.normal(size=n))
+            ps.v[:n] = cupy.asarray(rng.normal(size=(n, d)))
+            ps.e[:n] = cupy.asarray(rng.uniform(0.01, 2.0, n))
+            rho = rng.uniform(0.5, 2.0, n)
+            p = rng.uniform(0.1, 1.0, n)
+            S = rho * rng.uniform(0.1, 1.0, n)
+            fb = (rng.uniform(size=n) < 0.3).astype(np.uint8)
+            if trial > 0:  # bad values at random rows
+                for arr, vals in ((rho, (0.0, -1.0, np.nan, np.inf)), (p, (0.0, -2.0, np.nan)),
+                                  (S, (0.0, 1e-9, 1e-300))):
+                    rows = rng.choice(n, 5, replace=False)
+                    arr[rows] = rng.choice(vals, 5)
+                dv = ps.dv[:n].get()
+                dv[rng.choice(n, 3, replace=False), rng.integers(0, d, 3)] = [np.nan, np.inf, -np.inf]
+                ps.dv[:n] = cupy.asarray(dv)
+                e = ps.e[:n].get()
+                e[rng.choice(n, 2, replace=False)] = [np.nan, -0.5]
+                ps.e[:n] = cupy.asarray(e)
+            ps.rho[:n], ps.p[:n] = cupy.asarray(rho), cupy.asarray(p)
+            old = (cupy.asarray(rng.normal(size=(n, d))), cupy.asarray(rng.normal(size=n) * 50))
+            st = {"status": cupy.asarray(rng.choice([0, 0, 0, 1, 2], n).astype(np.int8)),
+                  "iters": cupy.asarray(rng.integers(0, 30, n).astype(np.int32))}
+            for df, dt_mode, c_e, mode in ((True, "courant", 0.3, "kick"),
+                                           (False, "courant", 0.0, "final"),
+                                           (True, "fixed", 0.3, None),
+                                           (True, "fixed", 0.0, "kick")):
+                sim.cfg = sim.cfg.replace(dt_mode=dt_mode, c_e=c_e)
+                diag = {"vsig": cupy.asarray(rng.uniform(0.0, 2.0, n))}
+                if df:
+                    diag.update(S=cupy.asarray(S), fallback=cupy.asarray(fb))
+                kick = 0.5 * 10.0 ** rng.uniform(-4, -1) if mode == "kick" else None
+                ref, kref = sim._tail_parts(diag, kick, old, mode == "final")
+                ref.update(zip(("n_wider", "n_stuck", "iters"), sim._closure_counts(st)))
+                got, kgot = sim._tail_parts_fused(diag, kick, old, mode == "final", st)
+                assert sorted(ref) == sorted(got), (sorted(ref), sorted(got))
+                for k in ref:
+                    a, b = cupy.asnumpy(got[k]).astype(float), cupy.asnumpy(ref[k]).astype(float)
+                    if k.startswith("dt:"):
+                        np.testing.assert_allclose(a, b, rtol=2.3e-16, err_msg=k)
+                    else:
+                        np.testing.assert_array_equal(a, b, err_msg=k)
+                if mode is None:
+                    assert kgot is None and kref is None
+                else:
+                    for a, b in zip(kgot, kref):
+                        np.testing.assert_array_equal(cupy.asnumpy(a), cupy.asnumpy(b))
+                checked += 1
+        # the drift: equal to the array operations (fused off)
+        dv = ps.dv[:n].get()
+        ps.dv[:n] = cupy.asarray(np.nan_to_num(dv, nan=1.0, posinf=2.0, neginf=-2.0))
+        ps.e[:n] = cupy.abs(ps.e[:n])
+        x0, v0, e0 = ps.x.copy(), ps.v.copy(), ps.e.copy()
+        sim.backend.drift(ps, 0.0123)
+        fused = (ps.x.copy(), ps.v.copy(), ps.e.copy())
+        ps.x[...], ps.v[...], ps.e[...] = x0, v0, e0
+        sim.fused_tail = False
+        sim.evaluate = lambda migrate, kick=None, final=False: (ps.dv[:n].copy(), ps.de[:n].copy())
+        sim._step_box = lambda dt: None
+        sim._leapfrog(0.0123)
+        for a, b, name in zip(fused, (ps.x, ps.v, ps.e), "xve"):
+            np.testing.assert_array_equal(cupy.asnumpy(a[:n]), cupy.asnumpy(b[:n]), err_msg=name)
+    assert checked == 32
+
+
 def test_host_reads_per_step():
     """On the simulated GPU (tests/cudasim.py counts every host read of a device value,
     which a device makes a synchronisation): a leapfrog step of the one-rank sphere

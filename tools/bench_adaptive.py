@@ -22,6 +22,8 @@ VARIANTS = {
     "fixed-KD": {"h_mode": "fixed", "scheme": "KD"},
     "adaptive-KD": {"scheme": "KD", "gpu_lists": "false"},
     "adaptive-KD-lists": {"scheme": "KD", "gpu_lists": "true"},
+    # the evaluation's checks and the drift as CuPy array operations (gpu_fused = false)
+    "adaptive-KD-lists-unfused": {"scheme": "KD", "gpu_lists": "true", "gpu_fused": "false"},
     "adaptive-DF": {"scheme": "DF", "gpu_lists": "false"},
     "adaptive-DF-lists": {"scheme": "DF", "gpu_lists": "true"},
     # gpu_dtype = mixed: pair arithmetic float32 relative to particle a, sums float64

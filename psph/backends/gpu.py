@@ -66,12 +66,16 @@ SOURCE_FILES = {
     "density": _SCHEMES_DIR / "density.cu",
     "KD": _SCHEMES_DIR / "kd.cu",
     "DF": _SCHEMES_DIR / "df.cu",
+    "step": _BACKENDS_DIR / "step.cu",
 }
 COMMON_HEADER = _SCHEMES_DIR / "common.cuh"
 #: dtype -> (real: sorted copies and sums, preal: pair arithmetic)
 DTYPES = {"float64": ("double", "double"), "float32": ("float", "float"),
           "mixed": ("double", "float")}
 BLOCK = 128  # threads per block of every kernel
+#: step.cu's slots before the box terms (tail_partial, tail_combine)
+TAIL_SLOTS = ("bad_state", "bad_rhs", "n_fb", "n_fluid", "t_c", "t_f", "vsig", "amax2",
+              "t_e", "h_max", "kept_bad", "n_wider", "n_stuck", "iters")
 
 
 class NVRTCCompileError(RuntimeError):
@@ -168,7 +172,7 @@ def av_gradient(kernel, av_kernel="same"):
 def build_sources(dim, kernel_name, scheme, av, ac, dtype="float64", nsub=2,
                   compact=False, av_kernel="same", df_norm="S", adaptive=False,
                   av_switch=False) -> dict:
-    """The specialised CUDA sources ``{"grid", "density", "rhs"}`` (strings) of one
+    """The specialised CUDA sources ``{"grid", "density", "rhs", "step"}`` (strings) of one
     configuration. Needs neither CuPy nor a device. ``compact``: the neighbour walk
     with per-lane lists (see common.cuh); ``av_kernel``, ``df_norm``: the config keys;
     ``adaptive``: h_mode = adaptive; ``av_switch``: the per-particle AV switch (div v
@@ -186,7 +190,8 @@ def build_sources(dim, kernel_name, scheme, av, ac, dtype="float64", nsub=2,
                    av_kernel=av_kernel, df_norm=df_norm, adaptive=adaptive,
                    av_switch=av_switch)
            + _inline_common(_read(SOURCE_FILES[scheme])))
-    return {"grid": grid, "density": density, "rhs": rhs}
+    step = _prefix(dim, nsub) + _read(SOURCE_FILES["step"])
+    return {"grid": grid, "density": density, "rhs": rhs, "step": step}
 
 
 def nvrtc_options(fmad=True) -> tuple:
@@ -425,6 +430,78 @@ class GPUBackend:
         part = self.cp.empty((nb, 2, dim))
         self._f("grid", "bbox_partial")((nb,), (256,), (np.int64(n), x, part))
         return part
+
+    def tail_fused(self, ps, diag, *, s_min_rel, courant=None, c_e=False, h_max=False,
+                   kick=None, old=None, final=False, box=False, st=None):
+        """The driver's device tail in two kernels (step.cu): over the owned particles
+        the counts of bad states and rhs, the DF fallback counts, the time step's
+        reductions (``courant``: "adaptive" t_c, t_f; "fixed" the largest vsig and
+        |a|^2), t_e (``c_e``), the largest H_a, and with ``kick`` (dt/2, ``old`` = dv, de
+        before the evaluation) or ``final`` the kept v, e, their check and (``box``)
+        the box terms of x, the kept v and dv; with ``st`` (the adaptive closure's status
+        and iters) the counts of status 1 and 2 and the iterations' sum. Returns
+        (values, kept): a dict of device
+        scalars (views of one array; "box" (3, 2, dim)) named as Simulation._device_tail
+        names them, and the kept (v, e) (new arrays with ``kick``, the state's with
+        ``final``, else None). The same values as the CuPy forms (tests/test_gpu.py)."""
+        cp, n, d = self.cp, ps.n_owned, self.dim
+        S, fb = diag.get("S"), diag.get("fallback")
+        flags = ((1 if S is not None else 0) | (2 if S is not None and fb is not None else 0)
+                 | (4 if courant == "adaptive" else 0) | (8 if courant == "fixed" else 0)
+                 | (16 if c_e else 0) | (32 if h_max else 0) | (64 if kick is not None else 0)
+                 | (128 if final else 0) | (256 if box and (kick is not None or final) else 0)
+                 | (512 if st is not None else 0))
+        nslot = len(TAIL_SLOTS) + 6 * d
+        dummy_f, dummy_u, dummy_s, dummy_i = self._tail_dummies()
+        kept = None
+        kv = ke = dummy_f
+        if kick is not None:
+            kv, ke = cp.empty((n, d)), cp.empty(n)
+            kept = (kv, ke)
+        elif final:
+            kept = (ps.v[:n], ps.e[:n])
+        warp, sms = self._tail_device()
+        blocks = max(1, min((n + 255) // 256, 8 * sms))
+        part = cp.empty(blocks * 256 // warp * nslot)  # a row per warp
+        out = cp.empty(nslot)
+        f64 = np.float64
+        args = (np.int64(n), np.int32(flags), f64(kick if kick is not None else 0.0),
+                f64(s_min_rel), ps.rho, ps.p, ps.e, ps.x, ps.v, ps.dv, ps.de, ps.H, ps.kind,
+                diag["vsig"] if courant is not None else dummy_f,
+                S if S is not None else dummy_f, fb if fb is not None else dummy_u,
+                old[0] if kick is not None else dummy_f,
+                old[1] if kick is not None else dummy_f,
+                st["status"] if st is not None else dummy_s,
+                st["iters"] if st is not None else dummy_i, kv, ke, part)
+        self._f("step", "tail_partial")((blocks,), (256,), args)
+        self._f("step", "tail_combine")((nslot,), (32,), (np.int64(blocks * 256), part, out))
+        vals = {k: out[i] for i, k in enumerate(TAIL_SLOTS)}
+        vals["box"] = out[len(TAIL_SLOTS):].reshape(3, 2, d)
+        return vals, kept
+
+    def drift(self, ps, dt) -> None:
+        """The leapfrog's drift of the owned particles in one kernel (step.cu): x +=
+        dt v, and on fluid rows x += dt^2/2 dv, v += dt dv, e += dt de; the same values
+        as the driver's array operations."""
+        n = ps.n_owned
+        if n:
+            self._f("step", "drift")(((n + BLOCK - 1) // BLOCK,), (BLOCK,),
+                                     (np.int64(n), np.float64(dt), np.float64(0.5 * dt * dt),
+                                      ps.kind, ps.x, ps.v, ps.e, ps.dv, ps.de))
+
+    def _tail_device(self):
+        """(warp size, multiprocessors) of the device (tail_partial's grid)."""
+        if getattr(self, "_warp_sms", None) is None:
+            at = self.cp.cuda.Device().attributes
+            self._warp_sms = (int(at["WarpSize"]), int(at["MultiProcessorCount"]))
+        return self._warp_sms
+
+    def _tail_dummies(self):
+        if getattr(self, "_dummies", None) is None:
+            cp = self.cp
+            self._dummies = (cp.zeros(1), cp.zeros(1, cp.uint8), cp.zeros(1, cp.int8),
+                             cp.zeros(1, cp.int32))
+        return self._dummies
 
     def box_terms(self, *arrays):
         """Device array (len(arrays), 2, dim): per axis the min and max of each (n, dim)
