@@ -340,8 +340,9 @@ def test_fused_tail_equals_array_operations(scene):
     from CuPy array operations (Simulation._tail_parts), on states with every kind of
     bad value (NaN, inf, rho, p, e <= 0, S_a = 0, S_a below S_MIN_REL rho, fallback
     rows, frozen rows, e going negative in the kick) and every switch: counts, maxima,
-    minima, box terms and the kept v, e equal; the dt terms to one rounding (CuPy's
-    sum(axis=1) may add |a|^2's terms in another order). A slot read from the wrong
+    minima, box terms and the kept v, e equal; the dt terms to two roundings (CuPy's
+    sum(axis=1) may add |a|^2's terms in another order). Also with one block of
+    threads (the grid-stride loop) and with frozen rows holding the largest vsig, |a|. A slot read from the wrong
     place, a dropped condition or a swapped min/max fails. And the drift kernel
     against _leapfrog's array operations: equal."""
     import cupy
@@ -352,6 +353,7 @@ def test_fused_tail_equals_array_operations(scene):
     for h_mode in ("adaptive", "fixed"):
         sim = _gpu_sim(scene, h_mode=h_mode, scheme="DF", **sets)
         assert sim.fused_tail
+        warp, sms = sim.backend._tail_device()
         ps, n, d = sim.ps, sim.ps.n_owned, sim.ps.dim
         kind = ps.kind[:n].get()
         if scene == "sphere":  # (sod has its frozen walls)
@@ -360,6 +362,8 @@ def test_fused_tail_equals_array_operations(scene):
             sim.all_fluid = False
         fluid = kind == 0
         for trial in range(4):
+            # odd trials: one block of 256 threads (< n), so the grid-stride loop runs on
+            sim.backend._warp_sms = (warp, 0 if trial % 2 else sms)
             ps.dv[:n] = cupy.asarray(rng.normal(size=(n, d)) * 10.0 ** rng.uniform(-3, 3))
             ps.de[:n] = cupy.asarray(rng.normal(size=n))
             ps.v[:n] = cupy.asarray(rng.normal(size=(n, d)))
@@ -388,7 +392,14 @@ def test_fused_tail_equals_array_operations(scene):
                                            (True, "fixed", 0.3, None),
                                            (True, "fixed", 0.0, "kick")):
                 sim.cfg = sim.cfg.replace(dt_mode=dt_mode, c_e=c_e)
-                diag = {"vsig": cupy.asarray(rng.uniform(0.0, 2.0, n))}
+                vsig = rng.uniform(0.0, 2.0, n)
+                if trial == 2:  # the frozen rows hold the largest vsig and |a|
+                    vsig[~fluid] = 3.0
+                    dv = ps.dv[:n].get()
+                    dv[~fluid] = 1e4
+                    dv[~np.isfinite(dv)] = 0.0  # (a NaN would hide them in the maxima)
+                    ps.dv[:n] = cupy.asarray(dv)
+                diag = {"vsig": cupy.asarray(vsig)}
                 if df:
                     diag.update(S=cupy.asarray(S), fallback=cupy.asarray(fb))
                 kick = 0.5 * 10.0 ** rng.uniform(-4, -1) if mode == "kick" else None
@@ -399,7 +410,8 @@ def test_fused_tail_equals_array_operations(scene):
                 for k in ref:
                     a, b = cupy.asnumpy(got[k]).astype(float), cupy.asnumpy(ref[k]).astype(float)
                     if k.startswith("dt:"):
-                        np.testing.assert_allclose(a, b, rtol=2.3e-16, err_msg=k)
+                        # (|a|^2's three terms may be grouped otherwise by CuPy: 2 ulp)
+                        np.testing.assert_allclose(a, b, rtol=5e-16, err_msg=k)
                     else:
                         np.testing.assert_array_equal(a, b, err_msg=k)
                 if mode is None:

@@ -443,7 +443,8 @@ class GPUBackend:
         (values, kept): a dict of device
         scalars (views of one array; "box" (3, 2, dim)) named as Simulation._device_tail
         names them, and the kept (v, e) (new arrays with ``kick``, the state's with
-        ``final``, else None). The same values as the CuPy forms (tests/test_gpu.py)."""
+        ``final``, else None). The same values as the CuPy forms
+        (tests/test_gpu_driver.py::test_fused_tail_equals_array_operations)."""
         cp, n, d = self.cp, ps.n_owned, self.dim
         S, fb = diag.get("S"), diag.get("fallback")
         flags = ((1 if S is not None else 0) | (2 if S is not None and fb is not None else 0)

@@ -3,7 +3,9 @@
 // fifty CuPy array operations. The CuPy forms (and the CPU path) are the driver's
 // _bad_state, _rhs_ok, _dt_terms, _kicked and the backend's box_terms: the same values,
 // bit for bit (counts, minima and maxima do not depend on the order; every sum of
-// products is written with _rn intrinsics so that --fmad=true contracts nothing).
+// products is written with _rn intrinsics so that --fmad=true contracts nothing), but
+// for |a|^2 = (a0^2 + a1^2) + a2^2 (numpy's order; CuPy's sum(axis=1) may group the
+// terms otherwise on a device: t_f and the largest |a|^2 to 2 roundings).
 //   tail_partial   one pass over the owned particles: per warp the partial count, min
 //                  or max of each slot below; with KICK also the kept v, e (the
 //                  leapfrog's corrector: v + kick (dv - dv_old) on fluid rows)
