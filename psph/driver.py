@@ -587,12 +587,8 @@ class Simulation:
         converge: _closure_wider decided as on the host path)."""
         ps, n, xp, b = self.ps, self.ps.n_owned, self.ps.xp, self.backend
         S = diag.get("S")
-        if self.fused_tail:
-            parts, kept = self._tail_parts_fused(diag, kick, old, final, st)
-        else:
-            parts, kept = self._tail_parts(diag, kick, old, final)
-            if st is not None:
-                parts.update(zip(("n_wider", "n_stuck", "iters"), self._closure_counts(st)))
+        tail = self._tail_parts_fused if self.fused_tail else self._tail_parts
+        parts, kept = tail(diag, kick, old, final, st)
         terms = [k[3:] for k in parts if k.startswith("dt:")]
         grid = b.tail_values()
         parts.update({"grid:" + k: v for k, v in grid.items()})
@@ -640,7 +636,7 @@ class Simulation:
         self.dt_next = self._dt_from({k: got["dt:" + k] for k in terms})
         return None
 
-    def _tail_parts(self, diag, kick, old, final):
+    def _tail_parts(self, diag, kick, old, final, st):
         """_device_tail's device values as CuPy array operations: (parts, kept)."""
         ps, n, b = self.ps, self.ps.n_owned, self.backend
         ok, fluid = self._rhs_ok(diag)
@@ -653,6 +649,8 @@ class Simulation:
         parts.update({"dt:" + k: v for k, v in self._dt_terms(diag).items()})
         if self.adaptive and n and self.comm.size == 1:
             parts["h_max"], parts["h_sum"] = ps.H[:n].max(), ps.H[:n].sum()
+        if st is not None:
+            parts.update(zip(("n_wider", "n_stuck", "iters"), self._closure_counts(st)))
         kept = None
         if kick is not None and n:
             # the corrector's v and e, formed here once (_leapfrog takes them over)
@@ -683,8 +681,7 @@ class Simulation:
         if diag.get("S") is not None and diag.get("fallback") is not None:
             parts["n_fb"], parts["n_fluid"] = vals["n_fb"], vals["n_fluid"]
         if n:  # (_dt_terms: none without owned particles)
-            names = {"adaptive": ("t_c", "t_f"), "fixed": ("vsig", "amax2")}.get(courant, ())
-            parts.update({"dt:" + k: vals[k] for k in names + (("t_e",) if cfg.c_e > 0 else ())})
+            parts.update({"dt:" + k: vals[k] for k in self._dt_term_names()})
             if self.adaptive and one:
                 parts["h_max"], parts["h_sum"] = vals["h_max"], ps.H[:n].sum()
         if st is not None:
@@ -716,6 +713,14 @@ class Simulation:
         then in both modes at most c_e e_a / |de_a/dt| over particles that cool (the
         step cannot take e below (1 - c_e) e); global minimum."""
         return self._dt_from({k: float(v) for k, v in self._dt_terms(diag).items()})
+
+    def _dt_term_names(self) -> tuple:
+        """The keys of _dt_terms where there are owned particles."""
+        cfg = self.cfg
+        names = ()
+        if cfg.dt_mode == "courant":
+            names = ("t_c", "t_f") if self.adaptive else ("vsig", "amax2")
+        return names + (("t_e",) if cfg.c_e > 0 else ())
 
     def _dt_terms(self, diag) -> dict:
         """The reductions over owned particles the time step needs (scalars of the
@@ -1238,10 +1243,18 @@ class Simulation:
         self._box_terms = None
         return box
 
+    def _evaluate_in(self, box, **kw):
+        """evaluate(migrate=True, **kw) with the grid's predicted ``box`` (or None)."""
+        self._box = box
+        try:
+            return self.evaluate(migrate=True, **kw)
+        finally:
+            self._box = None
+
     def _leapfrog(self, dt):
         ps = self.ps
         n = ps.n_owned
-        self._box = self._step_box(dt)
+        box = self._step_box(dt)
         if self.fused_tail:  # the same operations in one kernel
             self.backend.drift(ps, dt)
         else:
@@ -1252,10 +1265,7 @@ class Simulation:
             self._fluid_add(v, fl, dt * a)
             self._fluid_add(e, fl, dt * de)
         self._kept = None
-        try:
-            a_old, de_old = self.evaluate(migrate=True, kick=0.5 * dt)
-        finally:
-            self._box = None
+        a_old, de_old = self._evaluate_in(box, kick=0.5 * dt)
         n = ps.n_owned
         kept, self._kept = self._kept, None
         if kept is not None:  # the device tail formed them (the same operations)
@@ -1275,22 +1285,14 @@ class Simulation:
         self._fluid_add(ps.e[:n], fl, dt * ps.de[:n])
         # f(y1), after migration: a particle that drifted past a cut is evaluated by
         # its new rank with all its neighbours; f(y0) travels with it in dv, de
-        self._box = box
-        try:
-            a0, de0 = self.evaluate(migrate=True)
-        finally:
-            self._box = None
+        a0, de0 = self._evaluate_in(box)
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
         # y = y1 + dt/2 (f(y1) - f(y0)); x: v1 - v0 = dt a0
         self._fluid_add(ps.x[:n], fl, 0.5 * dt * dt * a0)
         self._fluid_add(ps.v[:n], fl, 0.5 * dt * (ps.dv[:n] - a0))
         self._fluid_add(ps.e[:n], fl, 0.5 * dt * (ps.de[:n] - de0))
-        self._box = box
-        try:
-            self.evaluate(migrate=True, final=True)
-        finally:
-            self._box = None
+        self._evaluate_in(box, final=True)
 
     # -- diagnostics ----------------------------------------------------------------
     def totals(self) -> dict:

@@ -403,8 +403,7 @@ def test_fused_tail_equals_array_operations(scene):
                 if df:
                     diag.update(S=cupy.asarray(S), fallback=cupy.asarray(fb))
                 kick = 0.5 * 10.0 ** rng.uniform(-4, -1) if mode == "kick" else None
-                ref, kref = sim._tail_parts(diag, kick, old, mode == "final")
-                ref.update(zip(("n_wider", "n_stuck", "iters"), sim._closure_counts(st)))
+                ref, kref = sim._tail_parts(diag, kick, old, mode == "final", st)
                 got, kgot = sim._tail_parts_fused(diag, kick, old, mode == "final", st)
                 assert sorted(ref) == sorted(got), (sorted(ref), sorted(got))
                 for k in ref:

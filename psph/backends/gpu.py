@@ -372,6 +372,7 @@ class GPUBackend:
         # grid's checks wait for its one read per evaluation (tail_values, tail_read)
         self.defer_reads = False
         self._list_max_dev = None
+        self._warp_sms = self._dummies = None  # (tail_fused: the device's, made once)
         self._ncell_last = None  # (occupied cells, cell size, particles) of the last grid
         # AV switch (av_switch = balsara): div v, |curl v| of the density pass (the
         # backend's arrays), the factor ps.av_s from them in av_switch_factor()
@@ -492,13 +493,13 @@ class GPUBackend:
 
     def _tail_device(self):
         """(warp size, multiprocessors) of the device (tail_partial's grid)."""
-        if getattr(self, "_warp_sms", None) is None:
+        if self._warp_sms is None:
             at = self.cp.cuda.Device().attributes
             self._warp_sms = (int(at["WarpSize"]), int(at["MultiProcessorCount"]))
         return self._warp_sms
 
     def _tail_dummies(self):
-        if getattr(self, "_dummies", None) is None:
+        if self._dummies is None:
             cp = self.cp
             self._dummies = (cp.zeros(1), cp.zeros(1, cp.uint8), cp.zeros(1, cp.int8),
                              cp.zeros(1, cp.int32))
