@@ -166,6 +166,14 @@ RUN_PARAMS = (
            "more than this factor (a strong shock) takes the KD form for the step (0: off)"),
     nonneg("df_kd_s", 0.1, "DF fallback: a particle with S_a < df_kd_s rho_a (a deficient "
            "neighbourhood, vacuum edge) takes the KD form for the step (0: off)"),
+    nonneg("rho_guard", 0.5, "h_mode = adaptive, kernels of order 4 and 6: a particle whose "
+           "density with the run's kernel is below rho_guard times its density with the "
+           "base kernel CkO2 (both at its H_a, from the closure's sums; the sign-changing "
+           "kernel's negative lobe outweighs its centre: a sparse neighbourhood ahead of a "
+           "vacuum edge) takes the base kernel's density and grad-h factor for the "
+           "evaluation, and with scheme DF the KD form with the base kernel's gradient; "
+           "counted (summary.json rho_guard_fraction; 0: off). Ordinary flow has ratios "
+           "of 0.92-1.3", float),
     Param("mood", True, "a posteriori per-particle fallback (after MOOD): a step's particles "
           "whose new state is invalid or leaves the relaxed local bounds are recomputed for "
           "that step with the base kernel CkO2 and the KD form (CPU backend; summary.json "
@@ -215,9 +223,10 @@ RUN_PARAMS = (
           "positions stay float64)", str, choices=("float64", "float32", "mixed")),
     Param("gpu_nsub", 2, "GPU grid cells per H (2: fewer candidates; 1: the CPU grid, same sums)",
           int, choices=(1, 2)),
-    Param("gpu_lists", False, "GPU, h_mode = adaptive: per-particle neighbour lists from the "
+    Param("gpu_lists", True, "GPU, h_mode = adaptive: per-particle neighbour lists from the "
           "closure's first pass, walked by its later passes and the rhs (same sums as the "
-          "grid walk, fewer candidates; not yet run on a device: off by default)", bool),
+          "grid walk, fewer candidates; on an H100, 16M sphere KD C4O4: 1.36e8 updates/s "
+          "against 1.08e8 without; false: the grid walk)", bool),
     Param("gpu_fused", True, "GPU: an evaluation's checks, time-step reductions and kept "
           "state in two fused kernels (psph/backends/step.cu; false: CuPy array "
           "operations, the same values)", bool),
@@ -237,7 +246,8 @@ NGB_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
 #: the method's setup (one H, AV with the run's kernel, its fixed dt rules, no retries,
 #: pure DF): what its figures and the method's tables and columns run with
 METHOD_SETUP = {"h_mode": "fixed", "av_kernel": "same", "c_e": "0", "max_retries": "0",
-                "df_kd_jump": "0", "df_kd_s": "0", "mood": "false", "av_switch": "none"}
+                "df_kd_jump": "0", "df_kd_s": "0", "mood": "false", "av_switch": "none",
+                "rho_guard": "0"}
 
 
 #: av_switch: the floor of alpha_ab where alpha_min = -1, per scheme. DF needs the AV

@@ -150,6 +150,7 @@ class Simulation:
         self.h_log = []
         self.retries = []
         self.fallback_count = 0   # DF particle-evaluations in the KD fallback form
+        self.guard_count = 0      # particle-evaluations with the density guard's base rho
         self.fluid_evals = 0
         self.h_capped = 0   # particle-evaluations whose H_a sat at the cap h_cap x mean H_a
         self.h_limit = np.inf
@@ -530,9 +531,15 @@ class Simulation:
         if self._mood_mask is not None or self._mood_mpi:
             diag = self._mood_rhs(diag)
         ok, fluid = self._rhs_ok(diag)
-        S, fb = diag.get("S"), diag.get("fallback")
+        S, fb, guard = diag.get("S"), diag.get("fallback"), diag.get("guard")
         if S is not None and fb is not None:
             self.fallback_count += int(fb[fluid].sum())
+        if guard is not None:
+            g = guard.astype(bool) & fluid
+            if diag.get("mood") is not None:  # recomputed by the base pass as a whole
+                g &= ~diag["mood"]
+            self.guard_count += int(g.sum())
+        if (S is not None and fb is not None) or guard is not None:
             self.fluid_evals += int(fluid.sum())
         self._fail(self.ps.xp.flatnonzero(~ok), self._what_rhs(S))
 
@@ -621,6 +628,9 @@ class Simulation:
                      self._what_state)
         if "n_fb" in got:
             self.fallback_count += int(got["n_fb"])
+        if "n_guard" in got:
+            self.guard_count += int(got["n_guard"])
+        if "n_fluid" in got:
             self.fluid_evals += int(got["n_fluid"])
         self._fail_n(int(got["bad_rhs"]), lambda: xp.flatnonzero(~self._rhs_ok(diag)[0]),
                      self._what_rhs(S))
@@ -640,11 +650,14 @@ class Simulation:
         """_device_tail's device values as CuPy array operations: (parts, kept)."""
         ps, n, b = self.ps, self.ps.n_owned, self.backend
         ok, fluid = self._rhs_ok(diag)
-        S, fb = diag.get("S"), diag.get("fallback")
+        S, fb, guard = diag.get("S"), diag.get("fallback"), diag.get("guard")
         parts = {"bad_state": self._bad_state().sum(dtype=np.int64),
                  "bad_rhs": (~ok).sum(dtype=np.int64)}
         if S is not None and fb is not None:
             parts["n_fb"] = ps.xp.where(fluid, fb, 0).sum(dtype=np.int64)
+        if guard is not None:
+            parts["n_guard"] = ps.xp.where(fluid, guard, 0).sum(dtype=np.int64)
+        if (S is not None and fb is not None) or guard is not None:
             parts["n_fluid"] = fluid.sum(dtype=np.int64)
         parts.update({"dt:" + k: v for k, v in self._dt_terms(diag).items()})
         if self.adaptive and n and self.comm.size == 1:
@@ -678,8 +691,13 @@ class Simulation:
             h_max=self.adaptive and one, kick=kick if kept_on else None, old=old,
             final=final and kept_on, box=one, st=st)
         parts = {"bad_state": vals["bad_state"], "bad_rhs": vals["bad_rhs"]}
-        if diag.get("S") is not None and diag.get("fallback") is not None:
-            parts["n_fb"], parts["n_fluid"] = vals["n_fb"], vals["n_fluid"]
+        has_fb = diag.get("S") is not None and diag.get("fallback") is not None
+        if has_fb:
+            parts["n_fb"] = vals["n_fb"]
+        if diag.get("guard") is not None:
+            parts["n_guard"] = vals["n_guard"]
+        if has_fb or diag.get("guard") is not None:
+            parts["n_fluid"] = vals["n_fluid"]
         if n:  # (_dt_terms: none without owned particles)
             parts.update({"dt:" + k: vals[k] for k in self._dt_term_names()})
             if self.adaptive and one:
@@ -1445,6 +1463,8 @@ class Simulation:
             "retries": self.retries,
             "df_fallback_fraction": (self.comm.allreduce(self.fallback_count)
                                      / max(self.comm.allreduce(self.fluid_evals), 1)),
+            "rho_guard_fraction": (self.comm.allreduce(self.guard_count)
+                                   / max(self.comm.allreduce(self.fluid_evals), 1)),
             **self._mood_summary(),
             "output_log": self.output_log,
             "interrupted": interrupted,

@@ -301,8 +301,9 @@ def test_device_tail_equals_the_host_checks(h_mode):
     fluid = cupy.asnumpy(ps.kind[:n]) == 0
     assert sim.fallback_count - f0 == int(fb[fluid].sum()) and sim.fluid_evals - e0 == int(fluid.sum())
     if h_mode == "adaptive":
-        H = cupy.asnumpy(ps.H[:n])
-        assert sim._h_local == (H.max(), H.sum(), n)
+        # the sum is CuPy's (the host path's, _tail_parts_fused): numpy's pairwise sum
+        # of the same values groups them otherwise (on an H100 one rounding apart)
+        assert sim._h_local == (float(ps.H[:n].max()), float(ps.H[:n].sum()), n)
     else:
         assert sim._h_local is None
     i = int(np.flatnonzero(fluid)[5])

@@ -239,6 +239,11 @@ class CPUBackend:
         self.high_order = not kernel.name.endswith("O2")
         self.qcb, self.gcb = base.packed()[2:]
         self.eta_d = eta_d(cfg, kernel.dim) if self.adaptive else 0.0
+        # the density guard (config rho_guard): adaptive high-order runs only; its flags
+        # of the last density pass (owned particles) go to the rhs
+        self.rho_guard = (float(cfg.get("rho_guard", 0.0))
+                          if self.adaptive and self.high_order else 0.0)
+        self.guard = np.zeros(0, np.uint8)
         self.grid = None
         self.h_search, self.grow = None, 0.0  # set by neighbours()
         # adaptive: rows sorted by x and cut to each particle's reach (module doc)
@@ -286,6 +291,8 @@ class CPUBackend:
                     grad, *vel, self.gcb, self.normf, self.div, self.curl)
             return None
         cfg = self.cfg
+        if self.rho_guard > 0.0:
+            self.guard = np.zeros(n, np.uint8)
         status = np.empty(n, np.int8)
         iters = np.empty(n, np.int32)
         # the closure's bracket top: min(grow H_a, h_search), or h_search
@@ -296,7 +303,7 @@ class CPUBackend:
                          self.sigma, self.n, self.qc, self.gc, self.qcb, self.gcb,
                          self.high_order, self.eta_d, cfg.h_tol, cfg.h_iter_max,
                          self.h_search, self.grow, ps.H, ps.rho, ps.zeta, status, iters,
-                         grad, *vel, self.div, self.curl)
+                         self.rho_guard, self.guard, grad, *vel, self.div, self.curl)
         return {"status": status, "iters": iters}
 
     def av_switch_factor(self, ps) -> None:
@@ -337,7 +344,7 @@ class CPUBackend:
                             cfg.eps, cfg.ac, cfg.alpha_tc, self.gc_av, self.own_av,
                             self.adaptive, ps.H, ps.zeta, Hs, srt(ps.zeta), self.sigma,
                             self.gcb, self.high_order, *sw, ps.dv, ps.de, vsig)
-            return {"vsig": vsig}
+            return self._with_guard({"vsig": vsig}, n)
         S = np.empty(n)
         fallback = np.zeros(n, np.uint8)
         self.scheme.rhs(n, ps.x, ps.v, ps.e, ps.rho, ps.p, ps.c, ps.m, ps.kind, g.me, *common,
@@ -345,8 +352,19 @@ class CPUBackend:
                         cfg.av, cfg.alpha, cfg.beta, cfg.eps, cfg.ac, cfg.alpha_tc,
                         cfg.eps_df, cfg.s_floor, cfg.df_norm == "moment", self.gc_av,
                         self.adaptive, ps.H, Hs, self.sigma, cfg.df_kd_jump, cfg.df_kd_s,
-                        *sw, ps.dv, ps.de, vsig, S, fallback)
-        return {"vsig": vsig, "S": S, "fallback": fallback}
+                        self._guard_of(n), self.gcb, *sw, ps.dv, ps.de, vsig, S, fallback)
+        return self._with_guard({"vsig": vsig, "S": S, "fallback": fallback}, n)
+
+    def _guard_of(self, n):
+        """The last density pass's guard flags when they are this evaluation's (n owned
+        particles; a length-0 array otherwise: no guard)."""
+        return self.guard if self.rho_guard > 0.0 and self.guard.shape[0] == n else self.guard[:0]
+
+    def _with_guard(self, diag, n):
+        g = self._guard_of(n)
+        if self.rho_guard > 0.0 and g.shape[0] == n:
+            diag["guard"] = g
+        return diag
 
 
 def balsara_av_s(xp, backend, ps, switch) -> None:

@@ -75,7 +75,7 @@ DTYPES = {"float64": ("double", "double"), "float32": ("float", "float"),
 BLOCK = 128  # threads per block of every kernel
 #: step.cu's slots before the box terms (tail_partial, tail_combine)
 TAIL_SLOTS = ("bad_state", "bad_rhs", "n_fb", "n_fluid", "t_c", "t_f", "vsig", "amax2",
-              "t_e", "h_max", "kept_bad", "n_wider", "n_stuck", "iters")
+              "t_e", "h_max", "kept_bad", "n_wider", "n_stuck", "iters", "n_guard")
 
 
 class NVRTCCompileError(RuntimeError):
@@ -323,7 +323,7 @@ class GPUBackend:
                None: the compiler's choice).
     ``lists``  adaptive mode: per-particle neighbour lists written by the closure's
                first pass and walked by its later passes and the rhs (default
-               ``cfg.gpu_lists``, False: not yet run on a device; off with ``compact``). Their capacity
+               ``cfg.gpu_lists``, True; off with ``compact``). Their capacity
                follows the longest list of the last evaluation (+15 %), within
                ``list_mem`` (default 0.3) of the device memory; a longer list is not
                used (that particle walks the grid's candidates): same sums either way.
@@ -361,7 +361,7 @@ class GPUBackend:
             self.eta_d = eta_d(cfg, d)
             self.n_ngb = NGB_VOLUME[d] * self.eta_d
         if lists is None:
-            lists = cfg.get("gpu_lists", False)
+            lists = cfg.get("gpu_lists", True)
         self.lists = bool(lists) and self.adaptive and not compact
         self.list_mem = float(list_mem)
         self.list_cap = list_cap  # a fixed capacity (tests); None: adaptive
@@ -378,6 +378,11 @@ class GPUBackend:
         # backend's arrays), the factor ps.av_s from them in av_switch_factor()
         self.av_switch = cfg.get("av_switch", "none") != "none" and bool(cfg.av)
         self.div = self.curl = None
+        # the density guard (config rho_guard; as the CPU backend): its flags of the
+        # last density pass (owned particles, device) go to the rhs
+        self.rho_guard = (float(cfg.get("rho_guard", 0.0))
+                          if self.adaptive and not kernel.name.endswith("O2") else 0.0)
+        self.guard = None
         srcs = build_sources(d, kernel.name, cfg.scheme, cfg.av, cfg.ac, self.dtype, self.nsub,
                              compact, cfg.get("av_kernel", "same"), cfg.get("df_norm", "S"),
                              self.adaptive, self.av_switch)
@@ -452,7 +457,8 @@ class GPUBackend:
                  | (4 if courant == "adaptive" else 0) | (8 if courant == "fixed" else 0)
                  | (16 if c_e else 0) | (32 if h_max else 0) | (64 if kick is not None else 0)
                  | (128 if final else 0) | (256 if box and (kick is not None or final) else 0)
-                 | (512 if st is not None else 0))
+                 | (512 if st is not None else 0)
+                 | (1024 if diag.get("guard") is not None else 0))
         nslot = len(TAIL_SLOTS) + 6 * d
         dummy_f, dummy_u, dummy_s, dummy_i = self._tail_dummies()
         kept = None
@@ -471,7 +477,7 @@ class GPUBackend:
                 f64(s_min_rel), ps.rho, ps.p, ps.e, ps.x, ps.v, ps.dv, ps.de, ps.H, ps.kind,
                 diag["vsig"] if courant is not None else dummy_f,
                 S if S is not None else dummy_f, fb if fb is not None else dummy_u,
-                old[0] if kick is not None else dummy_f,
+                diag["guard"] if diag.get("guard") is not None else dummy_u, old[0] if kick is not None else dummy_f,
                 old[1] if kick is not None else dummy_f,
                 st["status"] if st is not None else dummy_s,
                 st["iters"] if st is not None else dummy_i, kv, ke, part)
@@ -708,11 +714,13 @@ class GPUBackend:
         Hs = H[g.order].astype(self.real)  # the sorted H before the closure (list radii)
         lists = cp.empty(K * g.n if K else 1, cp.int32)
         lcount = cp.empty(g.n if K else 1, cp.int32)
+        guard = cp.zeros(n if self.rho_guard > 0.0 else 1, cp.uint8)
         self._launch("density", "density_adaptive", g.n, np.int64(g.n), np.int64(n), g.order,
                      kind, P, g.scell, g.ranges, self._r(self.sigma), self._r(self.eta_d),
                      self._r(cfg.h_tol), np.int32(cfg.h_iter_max), self._r(self.h_search),
                      self._r(self.grow), Hs, lists, lcount, np.int32(K), H, rho, zeta,
-                     status, iters, *grad)
+                     status, iters, self._r(self.rho_guard), guard, *grad)
+        self.guard = guard if self.rho_guard > 0.0 else None
         del Hs
         g.lists, g.lcount, g.K = lists, lcount, K
         if K:
@@ -801,6 +809,8 @@ class GPUBackend:
         else:  # no lists: the kernels walk the grid and never read these
             none = cp.zeros(1, cp.int32)
             lists = (none, none, np.int32(0))
+        # the guard's flags where they are this evaluation's (n owned particles)
+        guard = self.guard if self.guard is not None and self.guard.shape[0] == n else None
         if self.scheme_name == "KD":
             self._launch("rhs", "rhs_kd", g.n, *head, Hw, r(self.normf), *av, HZ,
                          r(self.sigma), *lists, AS, dv, de, vsig)
@@ -811,8 +821,11 @@ class GPUBackend:
             self._launch("rhs", "rhs_df", g.n, *head, Hw, r(self.normw), r(self.normf),
                          r(self.w0), *av, r(cfg.eps_df), r(cfg.s_floor), HZ, r(self.sigma),
                          r(cfg.get("df_kd_jump", 0.0)), r(cfg.get("df_kd_s", 0.0)), *lists,
-                         AS, fallback, dv, de, vsig, S)
+                         AS, guard if guard is not None else cp.zeros(1, cp.uint8),
+                         np.int32(guard is not None), fallback, dv, de, vsig, S)
             out = {"vsig": vsig, "S": S, "fallback": fallback}
+        if guard is not None:
+            out["guard"] = guard
         if host:
             ps.dv[:n] = dv[:n].get()
             ps.de[:n] = de[:n].get()

@@ -33,6 +33,7 @@ typedef long long i64;
 #define T_FINAL 128    // kept v, e = v, e (rk2: the state evaluated is the kept one)
 #define T_BOX 256      // min, max of x, the kept v, dv per axis
 #define T_CLOSURE 512  // adaptive: the closure's status counts and iterations
+#define T_GUARD 1024   // the density guard's flags given (counted)
 
 #define S_BAD_STATE 0
 #define S_BAD_RHS 1
@@ -48,7 +49,8 @@ typedef long long i64;
 #define S_N_WIDER 11   // status 1 (density.cu: the root lies beyond the search radius)
 #define S_N_STUCK 12   // status 2 (no convergence)
 #define S_ITERS 13
-#define S_BOX 14
+#define S_N_GUARD 14   // fluid particles with the density guard's flag
+#define S_BOX 15
 #define NSLOT (S_BOX + 6 * DIM)
 
 // 0: sum, 1: min, 2: max (NaN-propagating, as CuPy's min and max), 3, 4: min, max
@@ -89,7 +91,7 @@ extern "C" __global__ void tail_partial(
     const double* __restrict__ de, const double* __restrict__ H,
     const unsigned char* __restrict__ kind, const double* __restrict__ vsig,
     const double* __restrict__ S, const unsigned char* __restrict__ fb,
-    const double* __restrict__ dv_old, const double* __restrict__ de_old,
+    const unsigned char* __restrict__ guard, const double* __restrict__ dv_old, const double* __restrict__ de_old,
     const signed char* __restrict__ status, const int* __restrict__ iters,
     double* __restrict__ kept_v, double* __restrict__ kept_e, double* __restrict__ part)
 {
@@ -124,11 +126,13 @@ extern "C" __global__ void tail_partial(
         }
         if (!ok)
             acc[S_BAD_RHS] += 1.0;
-        if ((flags & T_S) && (flags & T_FB)) {
-            if (fluid)
-                acc[S_N_FB] += (double)fb[i];
+        const bool has_fb = (flags & T_S) && (flags & T_FB);
+        if (has_fb && fluid)
+            acc[S_N_FB] += (double)fb[i];
+        if ((flags & T_GUARD) && fluid)
+            acc[S_N_GUARD] += (double)guard[i];
+        if (has_fb || (flags & T_GUARD))
             acc[S_N_FLUID] += fluid ? 1.0 : 0.0;
-        }
         // _dt_terms
         if (flags & T_COURANT_H) {
             const double vs = vsig[i], h = H[i];

@@ -206,7 +206,7 @@ H_NO_CONVERGENCE = 2
 @njit(parallel=True, cache=True)
 def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb, gcb,
                      high_order, eta_d, tol, max_iter, h_search, grow, H, rho, zeta, status,
-                     iters, grad, v, vs, div, curl):
+                     iters, guard_frac, guard, grad, v, vs, div, curl):
     """Adaptive support radius (h_mode = adaptive), density and grad-h factor of owned
     FLUID particles (FROZEN ones keep H, rho; zeta = 0).
 
@@ -229,11 +229,20 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
     Hernquist 2002; Price 2012 eq. 93). ``iters`` counts the sums formed.
 
     With ``grad`` also div v_a and |curl v_a| (as :func:`density`) with the base kernel's
-    gradient at the accepted H_a, formed in the same passes as the closure's sums."""
+    gradient at the accepted H_a, formed in the same passes as the closure's sums.
+
+    Guard (``guard_frac`` > 0, high-order kernels; config rho_guard): where the run's
+    kernel gives rho_a < guard_frac rho~_a (its negative lobe outweighs its centre: a
+    sparse neighbourhood at a vacuum edge), rho_a and zeta_a are the base kernel's (as
+    in a run with the base kernel) and ``guard[i]`` = 1
+    (the DF rhs then takes the KD form with the base kernel for that particle);
+    ``guard`` of length 0: not written."""
     dim = x.shape[1]
     for i in prange(n_owned):
         status[i] = H_OK
         iters[i] = 0
+        if guard.shape[0]:
+            guard[i] = 0
         if kind[i] == FROZEN:
             zeta[i] = 0.0
             if grad:
@@ -312,7 +321,9 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
             h = hn
         if not done:
             status[i] = H_NEEDS_WIDER if (not hi_seen and h >= top) else H_NO_CONVERGENCE
-        if not high_order:
+        if not high_order or (guard_frac > 0.0 and swh < guard_frac * sw):
+            if high_order and guard.shape[0]:
+                guard[i] = 1
             swh = sw
             th = dim * sw - tq
         inv_h = 1.0 / h

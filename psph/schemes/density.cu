@@ -151,7 +151,8 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
                                             double* __restrict__ rho,
                                             double* __restrict__ zeta,
                                             signed char* __restrict__ status,
-                                            int* __restrict__ iters,
+                                            int* __restrict__ iters, real guard_frac,
+                                            unsigned char* __restrict__ guard,
                                             const Vec4* __restrict__ V,
                                             double* __restrict__ div,
                                             double* __restrict__ curl)
@@ -164,6 +165,9 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     // Hs = the sorted H before this closure) and later passes walk it.
     // AV_SWITCH: also div v_a and |curl v_a| with the base kernel's gradient at the
     // accepted H_a, in the closure's passes (V: sorted velocities).
+    // guard_frac > 0 (HIGH_ORDER, config rho_guard): where the run's kernel's density is
+    // below guard_frac times the base kernel's, rho_a and zeta_a are the base kernel's
+    // and guard[i] = 1 (else 0; guard is written only with guard_frac > 0).
     // Every lane of a warp stays in the loop until all of its lanes are done.
     const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
@@ -307,6 +311,8 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         lcount[t] = cnt;
     if (!owned)
         return;
+    if (guard_frac > R(0.0))
+        guard[i] = 0;
     if (!active) {
         zeta[i] = 0.0;
         status[i] = 0;
@@ -319,7 +325,13 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     }
     status[i] = done ? 0 : ((!hi_seen && h >= top) ? 1 : 2);
     iters[i] = it_count;
-#if !HIGH_ORDER
+#if HIGH_ORDER
+    if (guard_frac > R(0.0) && swh < guard_frac * sw) {
+        guard[i] = 1;
+        swh = sw;
+        th = R(DIM) * sw - tq;
+    }
+#else
     swh = sw;
     th = R(DIM) * sw - tq;
 #endif

@@ -19,6 +19,8 @@
 // gradient and Hbar (the walk's radius H is the search radius). A particle with no
 // neighbour in its DF sums feels no DF force (S_a = 0). AV_SWITCH: Pi_ab times
 // (s_a + s_b) / 2 (as KD), AS = the sorted switch factors av_s.
+// use_guard (adaptive): guard[i] = the density guard's flag of owned particle i
+// (density_adaptive): a flagged particle falls back, with the base kernel's gradient.
 // Thread t: sorted particle t (see common.cuh); results go to ParticleSet index order[t].
 #include "common.cuh"
 
@@ -33,6 +35,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                                   real kd_s, const int* __restrict__ lists,
                                   const int* __restrict__ lcount, int K,
                                   const real* __restrict__ AS,
+                                  const unsigned char* __restrict__ guard, int use_guard,
                                   unsigned char* __restrict__ fallback,
                                   double* __restrict__ dv, double* __restrict__ de,
                                   double* __restrict__ vsig, double* __restrict__ S)
@@ -149,7 +152,8 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
             if (w > vmax)
                 vmax = w;
         });
-    const bool fall = nnb > 0 && ((kd_jump > R(0.0) && p_hi > kd_jump * p_lo)
+    const bool guarded = use_guard && active && guard[i] != 0;
+    const bool fall = nnb > 0 && (guarded || (kd_jump > R(0.0) && p_hi > kd_jump * p_lo)
                                   || (kd_s > R(0.0) && Sa < kd_s * ta.x));
     // a discontinuity or a deficient neighbourhood: the KD form (psph/schemes/df.py),
     // from a second walk over the neighbours of the particles that fall back
@@ -166,7 +170,9 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                 return;
             const preal r = psqrt(r2);
             const Support sb = support_of(hzb);
-            const preal fk = PR(0.5) * (kernel_f_s(r, sa) + kernel_f_s(r, sb));
+            const preal fk = guarded  // the guard: the base kernel's gradient
+                ? PR(0.5) * (kernel_f_s_base(r, sa) + kernel_f_s_base(r, sb))
+                : PR(0.5) * (kernel_f_s(r, sa) + kernel_f_s(r, sb));
 #else
             const preal fk = kernel_f(psqrt(r2) * inv_Ha_p) * normf_p;
 #endif

@@ -32,7 +32,9 @@ e) or S_a < ``df_kd_s`` rho_a (a deficient neighbourhood: vacuum edge, where 1/S
 blows up), the particle's pressure force and p dV work are KD's,
 -sum m_b (p_a/rho_a^2 + p_b/rho_b^2) grad W_ab and (p_a/rho_a^2) sum m_b v_ab . grad W_ab
 (with the mean gradient of H_a and H_b in adaptive mode); AV and AC as for DF. The
-fallback particles are counted (``fallback`` = 1) and reported as a fraction.
+fallback particles are counted (``fallback`` = 1) and reported as a fraction. A particle
+whose density the guard took from the base kernel (config rho_guard, adaptive mode)
+falls back too, with the base kernel's gradient in that KD form.
 
 Adaptive support radii (h_mode = adaptive): gather form, every DF sum of particle a
 uses W_ab(H_a) over r < H_a and S_a = rho_a - m_a W_aa(H_a) (still exact for linear
@@ -56,14 +58,17 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
         H, n, qc, gc, normw, normf, w0, use_av, alpha, beta, eps, use_ac, alpha_tc,
         eps_df, s_floor, moment_norm, gc_av, adaptive, Ha_arr, Hs, sigma,
-        kd_jump, kd_s, av_switch, av_s, av_ss, dv, de, vsig, S, fallback):
+        kd_jump, kd_s, guard, gcb, av_switch, av_s, av_ss, dv, de, vsig, S, fallback):
     """Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
     ``normf`` = sigma / H^(d+2), ``w0`` = W(0); ``gc_av`` is the kernel gradient used
     by the AV and AC terms (the kernel's own, or the positive base kernel CkO2).
     With ``adaptive`` the support radii are ``Ha_arr`` / ``Hs`` (sorted) and H, normw,
     normf, w0 are unused (module doc). Fallback to the KD form per particle (module
     doc): ``kd_jump`` (pressure ratio, 0: off) and ``kd_s`` (S_a / rho_a, 0: off);
-    ``fallback[i]`` = 1 where it was used. ``av_switch``: Pi_ab (s_a + s_b) / 2 (as KD)."""
+    ``fallback[i]`` = 1 where it was used. ``guard`` (length n_owned, or 0: none): the
+    density guard's flags (psph.schemes.common.density_adaptive): a flagged particle
+    falls back too, with the base kernel's gradient ``gcb`` in its KD form.
+    ``av_switch``: Pi_ab (s_a + s_b) / 2 (as KD)."""
     dim = x.shape[1]
     H2 = H * H
     inv_H = 1.0 / H
@@ -156,12 +161,14 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                     vmax = w
         Sa = S[i]
         fallback[i] = 0
-        if nnb > 0 and ((kd_jump > 0.0 and p_hi > kd_jump * p_lo)
+        guarded = guard.shape[0] > 0 and guard[i] != 0
+        if nnb > 0 and (guarded or (kd_jump > 0.0 and p_hi > kd_jump * p_lo)
                         or (kd_s > 0.0 and Sa < kd_s * rho[i])):
             # a discontinuity (pressure ratio within H_a above kd_jump) or a deficient
             # neighbourhood (free surface): the KD form for this particle and step, from
             # a second walk over its neighbours (rare: the first walk stays lean)
             fallback[i] = 1
+            gk = gcb if guarded else gc  # the guard: the base kernel's gradient
             k0 = 0.0    # sum m_b (p_a/rho_a^2 + p_b/rho_b^2) grad W
             k1 = 0.0
             k2 = 0.0
@@ -177,8 +184,8 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                         if r2 >= hm * hm or r2 == 0.0:
                             continue
                         r = np.sqrt(r2)
-                        fk = 0.5 * (kernel_f_h(r, Ha, sigma, n, gc, dim)
-                                    + kernel_f_h(r, Hb, sigma, n, gc, dim))
+                        fk = 0.5 * (kernel_f_h(r, Ha, sigma, n, gk, dim)
+                                    + kernel_f_h(r, Hb, sigma, n, gk, dim))
                     else:
                         if r2 >= H2 or r2 == 0.0:
                             continue
