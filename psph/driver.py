@@ -1463,8 +1463,10 @@ class Simulation:
             "retries": self.retries,
             "df_fallback_fraction": (self.comm.allreduce(self.fallback_count)
                                      / max(self.comm.allreduce(self.fluid_evals), 1)),
-            "rho_guard_fraction": (self.comm.allreduce(self.guard_count)
-                                   / max(self.comm.allreduce(self.fluid_evals), 1)),
+            # (guarded DF particles take the KD form: df_fallback_fraction counts them too)
+            "rho_guard_fraction": ((self.comm.allreduce(self.guard_count)
+                                    / max(self.comm.allreduce(self.fluid_evals), 1))
+                                   if getattr(self.backend, "rho_guard", 0.0) > 0.0 else None),
             **self._mood_summary(),
             "output_log": self.output_log,
             "interrupted": interrupted,

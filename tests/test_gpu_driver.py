@@ -343,7 +343,9 @@ def test_fused_tail_equals_array_operations(scene):
     rows, frozen rows, e going negative in the kick) and every switch: counts, maxima,
     minima, box terms and the kept v, e equal; the dt terms to two roundings (CuPy's
     sum(axis=1) may add |a|^2's terms in another order). Also with one block of
-    threads (the grid-stride loop) and with frozen rows holding the largest vsig, |a|. A slot read from the wrong
+    threads (the grid-stride loop) and with frozen rows holding the largest vsig, |a|,
+    with and without the density guard's flags (n_guard, and n_fluid with them alone). A
+    slot read from the wrong
     place, a dropped condition or a swapped min/max fails. And the drift kernel
     against _leapfrog's array operations: equal."""
     import cupy
@@ -403,6 +405,8 @@ def test_fused_tail_equals_array_operations(scene):
                 diag = {"vsig": cupy.asarray(vsig)}
                 if df:
                     diag.update(S=cupy.asarray(S), fallback=cupy.asarray(fb))
+                if trial % 2 == 0 or not df:  # the density guard's flags (KD alone too)
+                    diag["guard"] = cupy.asarray((rng.uniform(size=n) < 0.2).astype(np.uint8))
                 kick = 0.5 * 10.0 ** rng.uniform(-4, -1) if mode == "kick" else None
                 ref, kref = sim._tail_parts(diag, kick, old, mode == "final", st)
                 got, kgot = sim._tail_parts_fused(diag, kick, old, mode == "final", st)

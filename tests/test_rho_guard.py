@@ -49,6 +49,15 @@ def test_outlier_takes_the_base_density():
     assert rho_ho < 0.5 * rho_base  # the case the guard is for (measured ratio 0.43)
     assert diag["guard"][i] == 1
     assert ps.rho[i] == pytest.approx(rho_base, rel=1e-12)
+    # and the base kernel's grad-h factor: zeta = (d sw + sum m q^2 g~) / (-sum m q^2 g~),
+    # w~ = W~ H^d / sigma, g~ = (dW~/dr / r) H^(d+2) / sigma
+    kb = get_kernel("C6O2", 3)
+    H = ps.H[i]
+    r = np.linalg.norm(ps.x[:ps.n_owned] - ps.x[i], axis=1)
+    m = ps.m[:ps.n_owned]
+    sw = np.sum(m * kb.w(r, H)) * H ** 3 / kb.sigma
+    tq = -np.sum(m * (r / H) ** 2 * kb.f(r, H)) * H ** 5 / kb.sigma
+    assert ps.zeta[i] == pytest.approx((3.0 * sw - tq) / tq, rel=1e-9)
     # every particle of the block keeps its own kernel's density
     assert diag["guard"][:i].sum() == 0
     j = 4 * 64 + 4 * 8 + 4  # a particle inside the block
@@ -124,6 +133,37 @@ def test_ordinary_states_are_not_guarded():
     cfg = adaptive_cfg(kernel="C6O4", scheme="DF", n_ngb=60.0, H=3.0, rho_guard=0.5)
     diag, _ = evaluate(ps, cfg)
     assert diag["guard"].sum() == 0
+
+
+def test_guard_that_does_not_fire_changes_nothing():
+    """rho_guard 0.5 against 0 on a state where it does not fire: every field equal bit
+    for bit (the guard's test adds no arithmetic to the sums)."""
+    out = []
+    for g in (0.0, 0.5):
+        x = lattice(3, 8, 1.0, jitter=0.2, seed=4)
+        n = len(x)
+        rng = np.random.default_rng(1)
+        ps = ParticleSet(3, x=x, v=rng.normal(0, 0.1, (n, 3)), m=np.ones(n),
+                         e=rng.uniform(0.5, 1.5, n))
+        ps.H[:] = 3.0
+        cfg = adaptive_cfg(kernel="C4O4", scheme="DF", n_ngb=60.0, H=3.0, rho_guard=g)
+        evaluate(ps, cfg)
+        out.append(ps)
+    a, b = out
+    for f in ("rho", "H", "zeta", "dv", "de"):
+        assert np.array_equal(getattr(a, f)[:a.n_owned], getattr(b, f)[:b.n_owned]), f
+
+
+def test_summary_reports_the_fraction(tmp_path):
+    """summary.json rho_guard_fraction: a fraction where the guard applies, None where it
+    cannot (an O2 kernel)."""
+    from psph.api import simulate
+    for kernel, want in (("C6O4", float), ("C6O2", type(None))):
+        s = simulate("sphere", tmp_path / kernel, log=lambda msg: None,
+                     n_particles=2000, kernel=kernel, t_end=0.05)
+        assert isinstance(s["rho_guard_fraction"], want), (kernel, s["rho_guard_fraction"])
+        if want is float:
+            assert 0.0 <= s["rho_guard_fraction"] <= 1.0
 
 
 def _evaluate_on(backend, ps, width=None):

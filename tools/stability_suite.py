@@ -289,7 +289,8 @@ def markdown(rows, cases, kernels, cols, command):
            "Columns other than `psph` run the method's setup (`"
            + " ".join(f"{k}={x}" for k, x in METHOD.items()) + "`) plus their variant; `psph` "
            "runs psph's defaults (each scene's h_mode and numerics, av_kernel=base, the energy "
-           "step limit c_e, step retries, DF's per-particle KD fallback). "
+           "step limit c_e, step retries, DF's per-particle KD fallback, the density guard "
+           "rho_guard). "
            "Variants: " + "; ".join(f"`{v}` = `{' '.join(f'{k}={x}' for k, x in VARIANTS[v][0].items())}`"
                                     f" ({'/'.join(VARIANTS[v][1])})" for v in variants_of(cols)
                                     if v not in ("default", "psph"))

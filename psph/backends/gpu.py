@@ -440,8 +440,8 @@ class GPUBackend:
     def tail_fused(self, ps, diag, *, s_min_rel, courant=None, c_e=False, h_max=False,
                    kick=None, old=None, final=False, box=False, st=None):
         """The driver's device tail in two kernels (step.cu): over the owned particles
-        the counts of bad states and rhs, the DF fallback counts, the time step's
-        reductions (``courant``: "adaptive" t_c, t_f; "fixed" the largest vsig and
+        the counts of bad states and rhs, the DF fallback and density guard counts, the
+        time step's reductions (``courant``: "adaptive" t_c, t_f; "fixed" the largest vsig and
         |a|^2), t_e (``c_e``), the largest H_a, and with ``kick`` (dt/2, ``old`` = dv, de
         before the evaluation) or ``final`` the kept v, e, their check and (``box``)
         the box terms of x, the kept v and dv; with ``st`` (the adaptive closure's status
@@ -477,7 +477,8 @@ class GPUBackend:
                 f64(s_min_rel), ps.rho, ps.p, ps.e, ps.x, ps.v, ps.dv, ps.de, ps.H, ps.kind,
                 diag["vsig"] if courant is not None else dummy_f,
                 S if S is not None else dummy_f, fb if fb is not None else dummy_u,
-                diag["guard"] if diag.get("guard") is not None else dummy_u, old[0] if kick is not None else dummy_f,
+                diag["guard"] if diag.get("guard") is not None else dummy_u,
+                old[0] if kick is not None else dummy_f,
                 old[1] if kick is not None else dummy_f,
                 st["status"] if st is not None else dummy_s,
                 st["iters"] if st is not None else dummy_i, kv, ke, part)
@@ -821,7 +822,7 @@ class GPUBackend:
             self._launch("rhs", "rhs_df", g.n, *head, Hw, r(self.normw), r(self.normf),
                          r(self.w0), *av, r(cfg.eps_df), r(cfg.s_floor), HZ, r(self.sigma),
                          r(cfg.get("df_kd_jump", 0.0)), r(cfg.get("df_kd_s", 0.0)), *lists,
-                         AS, guard if guard is not None else cp.zeros(1, cp.uint8),
+                         AS, guard if guard is not None else self._tail_dummies()[1],
                          np.int32(guard is not None), fallback, dv, de, vsig, S)
             out = {"vsig": vsig, "S": S, "fallback": fallback}
         if guard is not None:

@@ -56,7 +56,12 @@ Metrics (from owned particles as partial sums, reduced by the driver):
 Known: DF with C6O4 (30k particles, h_over_dx 4.5) stops at t = 0.16 with S_a < 0 at a
 particle of the vacuum edge (few neighbours, the kernel's negative lobe); with
 ``--set s_floor=0.1`` it reaches t = 1 with R_sph / R - 1 = +3.2 %, rho 18 % off and an
-energy drift of +26 %. KD C4O2 at 1e5 particles: -0.19 %, 1.5 %, -3e-5.
+energy drift of +26 %. KD C4O2 at 1e5 particles: -0.19 %, 1.5 %, -3e-5. (That is the
+method's fixed H.) With psph's defaults (adaptive H, n_ngb 250, the density guard
+rho_guard 0.5) DF C6O4 with 1M particles on the GPU reaches t = 1 with R_sph / R - 1 =
+-7.3e-5; without the guard it stopped at t = 0.49, where particles running ahead of the
+edge along the lattice's <110> rows had a negative density with the run's kernel
+(tools/NOTES.md, session 10).
 
 Run: ``python -m psph.run sphere --set scheme=KD --set kernel=C4O2`` (n_particles 1e5,
 89 steps, about 8 minutes on one loaded core). Plot:
