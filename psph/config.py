@@ -121,6 +121,9 @@ RUN_PARAMS = (
           "in one evaluation, within the search radius (grid cells, halo width) h_grow x "
           "the largest H_a; a closure that needs more doubles both and repeats",
           float, minimum=1.0, strict_min=True),
+    Param("h_predict", True, "h_mode = adaptive: start each closure from H_a (1 + dt "
+          "d ln H_a/dt), the rate from the last evaluation's pair sums (its first pass "
+          "then accepts where the flow is smooth; false: from the last H_a)", bool),
     nonneg("t_end", 0.2, "end time"),
     positive("dt", 1e-4, "time step (dt_mode = fixed) or its upper bound (courant)"),
     Param("dt_mode", "fixed", "fixed dt, or Courant-limited dt = cfl (H/2) / max vsig",

@@ -313,13 +313,14 @@ class Simulation:
         return ps
 
     # -- one right-hand-side evaluation ----------------------------------------------
-    def evaluate(self, migrate: bool, kick=None, final=False):
+    def evaluate(self, migrate: bool, kick=None, final=False, tau=0.0):
         """Run the stages of one evaluation (see module doc). Returns the previous dv,
         de of the owned particles (as they stand after migration). ``kick``: the
         leapfrog's corrector factor dt/2 that follows; ``final``: the state evaluated
         is the step's kept one (rk2's second evaluation). With either, the device path
         checks the kept e and forms the next grid's box terms with the evaluation's
-        read."""
+        read. ``tau``: the time since the evaluation whose hdot the particles carry
+        (adaptive mode: the closure starts from the H_a predicted for now)."""
         ps, b, d, T = self.ps, self.backend, self.domain, self.timers
         if migrate:
             with T("migrate"):
@@ -329,7 +330,9 @@ class Simulation:
                 self.balance_log[-1]["after"] = imbalance(self.comm, ps.n_owned)
         else:
             ps.drop_halos()
-        width = self._search_radius()
+        width = self._search_radius()  # (from the H_a before the prediction, on every backend)
+        if tau and self.adaptive and self.cfg.get("h_predict", True):
+            self._predict_h(tau)
         widen = 0
         old = None
         while True:
@@ -374,6 +377,17 @@ class Simulation:
         self._exact_cells = False
         self._check_dt()
         return old
+
+    def _predict_h(self, tau) -> None:
+        """The closure's starting H_a: H_a exp(tau hdot) to first order, H_a (1 + tau
+        hdot) with the factor kept within [1 / h_grow, h_grow] (hdot of the last
+        evaluation, psph.schemes.common.h_rate; 0 for FROZEN particles, whose H stays).
+        Only the start changes: the closure still converges to h_tol from it, but where
+        the prediction is within h_tol (smooth flow) its first pass accepts."""
+        ps, n, g = self.ps, self.ps.n_owned, self.cfg.h_grow
+        xp = ps.xp
+        f = 1.0 + tau * ps.hdot[:n]
+        ps.H[:n] *= xp.clip(f, 1.0 / g, g)
 
     def _closure(self, width, widen):
         """Halos of width ``width``, the grid and the density (the H_a closure in
@@ -1283,7 +1297,7 @@ class Simulation:
             self._fluid_add(v, fl, dt * a)
             self._fluid_add(e, fl, dt * de)
         self._kept = None
-        a_old, de_old = self._evaluate_in(box, kick=0.5 * dt)
+        a_old, de_old = self._evaluate_in(box, kick=0.5 * dt, tau=dt)
         n = ps.n_owned
         kept, self._kept = self._kept, None
         if kept is not None:  # the device tail formed them (the same operations)
@@ -1303,7 +1317,7 @@ class Simulation:
         self._fluid_add(ps.e[:n], fl, dt * ps.de[:n])
         # f(y1), after migration: a particle that drifted past a cut is evaluated by
         # its new rank with all its neighbours; f(y0) travels with it in dv, de
-        a0, de0 = self._evaluate_in(box)
+        a0, de0 = self._evaluate_in(box, tau=dt)
         n = ps.n_owned
         fl = ps.kind[:n] == FLUID
         # y = y1 + dt/2 (f(y1) - f(y0)); x: v1 - v0 = dt a0
@@ -1361,6 +1375,10 @@ class Simulation:
                "H_max": self.comm.allreduce(float(H.max()) if k else 0.0, "max")}
         if self.adaptive:
             out["n_ngb"] = self.cfg.n_ngb
+            it = getattr(self, "h_iters", None)  # the last closure's (iterations, particles)
+            if it is not None:
+                tot = self.comm.allreduce(int(it[0]))
+                out["h_iters_mean"] = tot / max(self.comm.allreduce(int(it[1])), 1)
         self.h_log.append(out)
         return out
 

@@ -20,6 +20,9 @@ Fields (names as in the equations and in the HDF5 snapshots):
     zeta grad-h factor of the adaptive KD force, grad_a W_ab(H_a) + zeta_a grad_a
          W~_ab(H_a) (W~ the base kernel; see psph.schemes.common.density_adaptive);
          0 in fixed mode; recomputed every evaluation, not stored
+    hdot d ln H_a / dt of the last evaluation (h_mode = adaptive; 0 in fixed mode and for
+         FROZEN particles): the driver starts the next closure from H_a (1 + dt hdot),
+         so it is stored in snapshots (psph.schemes.common.h_rate)
     av_s AV switch factor s_a of av_switch = balsara (alpha_ab = alpha (s_a + s_b) / 2,
          psph.schemes.common.balsara_switch); 1 (constant alpha) otherwise and for
          FROZEN particles; recomputed every evaluation, not stored
@@ -37,10 +40,13 @@ FROZEN = 1
 FIELDS = {
     "x": "vec", "v": "vec", "m": "f8", "e": "f8", "rho": "f8", "p": "f8", "c": "f8",
     "id": "i8", "kind": "u1", "dv": "vec", "de": "f8", "H": "f8", "zeta": "f8",
-    "av_s": "f8",
+    "av_s": "f8", "hdot": "f8",
 }
 #: fields written to snapshots, in this order
-SNAPSHOT_FIELDS = ("x", "v", "m", "rho", "e", "p", "id", "kind", "dv", "de", "H")
+SNAPSHOT_FIELDS = ("x", "v", "m", "rho", "e", "p", "id", "kind", "dv", "de", "H", "hdot")
+#: snapshot fields an older snapshot may lack (read as 0: a restart from it predicts
+#: no H_a change for its first closure)
+OPTIONAL_FIELDS = ("hdot",)
 
 
 def array_module(a):

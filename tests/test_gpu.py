@@ -515,6 +515,8 @@ def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, cfg_o
         err[f] = _rel(dg[f], dc[f])
     gdv, cdv, gde, cde = pg.dv[:n], pc.dv[:n], pg.de[:n], pc.de[:n]
     err["dv_plain"], err["de_plain"] = _rel(gdv, cdv), _rel(gde, cde)
+    assert np.abs(pc.hdot[:n]).max() > 0  # (the random velocities give rates to compare)
+    err["hdot"] = _rel(pg.hdot[:n], pc.hdot[:n])
     if scheme == "DF":  # as in _run_both: the sums before the division by S_a
         err["dv"] = _rel(gdv * dg["S"][:, None], cdv * dc["S"][:, None])
         err["de"] = _rel(gde * dg["S"], cde * dc["S"])

@@ -433,7 +433,7 @@ def test_fused_tail_equals_array_operations(scene):
         fused = (ps.x.copy(), ps.v.copy(), ps.e.copy())
         ps.x[...], ps.v[...], ps.e[...] = x0, v0, e0
         sim.fused_tail = False
-        sim.evaluate = lambda migrate, kick=None, final=False: (ps.dv[:n].copy(), ps.de[:n].copy())
+        sim.evaluate = lambda migrate, kick=None, final=False, tau=0.0: (ps.dv[:n].copy(), ps.de[:n].copy())
         sim._step_box = lambda dt: None
         sim._leapfrog(0.0123)
         for a, b, name in zip(fused, (ps.x, ps.v, ps.e), "xve"):

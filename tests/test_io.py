@@ -42,7 +42,7 @@ def test_round_trip(tmp_path, mode, dim):
     ps.append_halos(ps.subset([0, 1]))  # halo copies are not written
     w = write(tmp_path / "snap_0003.h5", ps, SerialComm(), ATTRS, mode=mode)
     assert (w.mode, w.n_total, w.path.name) == (mode, 11, "snap_0003.h5")
-    assert w.nbytes == 11 * (3 * 8 * dim + 6 * 8 + 8 + 1) and w.seconds > 0  # x v dv; m rho e p de H; id; kind
+    assert w.nbytes == 11 * (3 * 8 * dim + 7 * 8 + 8 + 1) and w.seconds > 0  # x v dv; m rho e p de H hdot; id; kind
     s = read_snapshot(w.path)
     assert_same(s, ps)
     a = s["attrs"]

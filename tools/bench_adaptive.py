@@ -43,7 +43,11 @@ def main(argv=None) -> int:
                     help="fixed-H variants: H / dx (2.7: about 80 neighbours in the fcc lattice)")
     ap.add_argument("--t-end", type=float, default=0.04)
     ap.add_argument("--kernel", default="C4O4")
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS),
+                    help="names of VARIANTS, each optionally with its own --set options "
+                         "after colons, e.g. adaptive-KD-lists:h_grow=1.03:gpu_nsub=3")
+    ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config option for every variant (repeatable)")
     ap.add_argument("--out", default="/tmp/bench_adaptive")
     ap.add_argument("--backend", default="gpu", help="gpu (default) or cpu (to try the tool)")
     ap.add_argument("--json", help="write the rows here too")
@@ -52,10 +56,20 @@ def main(argv=None) -> int:
                          "same N and kernel (float64, and mixed if a variant is mixed) and "
                          "print each variant's fraction of it")
     a = ap.parse_args(argv)
+    specs = []
+    for v in a.variants:
+        name, *sets = v.split(":")
+        if name not in VARIANTS:
+            ap.error(f"variant {name!r}; allowed: {', '.join(VARIANTS)}")
+        bad = [kv for kv in sets + a.extra if "=" not in kv]
+        if bad:
+            ap.error(f"option {bad[0]!r}: expected KEY=VALUE")
+        specs.append((v, {**VARIANTS[name], **dict(kv.split("=", 1) for kv in a.extra + sets)}))
     rows = []
     ceiling = {}
     if a.ceiling:
-        dtypes = ["float64"] + (["mixed"] if any("mixed" in v for v in a.variants) else [])
+        mixed = any(o.get("gpu_dtype") == "mixed" for _, o in specs)
+        dtypes = ["float64"] + (["mixed"] if mixed else [])
         for dt in dtypes:
             cmd = [sys.executable, str(Path(__file__).with_name("bench_ceiling.py")), "--n",
                    str(int(a.n)), "--kernel", a.kernel, "--h-over-dx", str(a.h_over_dx),
@@ -68,11 +82,11 @@ def main(argv=None) -> int:
                 continue
             ceiling[dt] = json.loads(line)
             print(line, flush=True)
-    for name in a.variants:
+    for name, over in specs:
         opts = {"n_particles": str(int(a.n)), "kernel": a.kernel, "t_end": str(a.t_end),
                 "n_ngb": str(a.ngb), "h_over_dx": str(a.h_over_dx), "progress": "false",
-                **VARIANTS[name]}
-        out = Path(a.out) / name
+                **over}
+        out = Path(a.out) / name.replace(":", "_").replace("=", "")
         cmd = [sys.executable, "-m", "psph.run", "sphere", "--backend", a.backend, "-o", str(out),
                "--overwrite"]
         for k, v in opts.items():
@@ -90,9 +104,11 @@ def main(argv=None) -> int:
         steps = max(int(s["steps"]), 1)
         t = s.get("loop_timers_s") or {}
         log = s.get("neighbour_log") or []
-        row = {"variant": name, "n": s["n_fluid"], "steps": s["steps"], "wall_s": s["wall_s"],
+        row = {"variant": name, "dtype": opts.get("gpu_dtype", "float64"), "n": s["n_fluid"], "steps": s["steps"], "wall_s": s["wall_s"],
                "updates_per_s": s["particle_updates_per_s"], "failed": s.get("failed"),
                "ngb_mean": (sum(e["ngb_mean"] for e in log) / len(log)) if log else None,
+               "h_iters_mean": (sum(e.get("h_iters_mean") or 0 for e in log) / len(log))
+               if log and log[0].get("h_iters_mean") is not None else None,
                "ms_per_step": {k: 1e3 * t[k] / steps for k in STAGES if k in t},
                "step_ms": 1e3 * s["wall_s"] / steps}
         rows.append(row)
@@ -101,19 +117,20 @@ def main(argv=None) -> int:
         print(f"\nceiling ({dt}, {c['kernel']}, {c['ngb']} neighbours, {c['n']} interior "
               f"particles): density {c['density_ms']:.2f} ms + force {c['force_ms']:.2f} ms "
               f"= {c['updates_per_s']:.3g} updates/s")
-    print(f"\n| variant | N | steps | ngb | updates/s | of ceiling | step ms | "
+    print(f"\n| variant | N | steps | ngb | H iters | updates/s | of ceiling | step ms | "
           + " | ".join(STAGES) + " |")
-    print("|---|---|---|---|---|---|---|" + "---|" * len(STAGES))
+    print("|---|---|---|---|---|---|---|---|" + "---|" * len(STAGES))
     for r in rows:
         if "n" not in r:
             print(f"| {r['variant']} | FAILED {r['failed']} |")
             continue
         ms = r["ms_per_step"]
         ngb = f"{r['ngb_mean']:.1f}" if r["ngb_mean"] else "-"
-        c = ceiling.get("mixed" if "mixed" in r["variant"] else "float64")
+        its = f"{r['h_iters_mean']:.2f}" if r.get("h_iters_mean") else "-"
+        c = ceiling.get(r["dtype"])
         frac = f"{r['updates_per_s'] / c['updates_per_s']:.2f}" if c else "-"
         r["of_ceiling"] = None if c is None else r["updates_per_s"] / c["updates_per_s"]
-        print(f"| {r['variant']} | {r['n']} | {r['steps']} | {ngb} | {r['updates_per_s']:.3g} "
+        print(f"| {r['variant']} | {r['n']} | {r['steps']} | {ngb} | {its} | {r['updates_per_s']:.3g} "
               f"| {frac} | {r['step_ms']:.1f} | " + " | ".join(f"{ms.get(k, 0):.1f}" for k in STAGES)
               + " |" + (f" failed: {r['failed'][:60]}" if r.get("failed") else ""))
     if a.json:

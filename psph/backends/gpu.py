@@ -800,6 +800,13 @@ class GPUBackend:
         else:
             de = cp.empty(n)
         vsig = cp.empty(n)
+        # hdot (adaptive): straight into a contiguous cupy ps.hdot, else a buffer
+        if not self.adaptive:
+            hdot = self._tail_dummies()[0]
+        elif not host and ps.hdot.flags.c_contiguous and ps.hdot.dtype == cp.float64:
+            hdot = ps.hdot
+        else:
+            hdot = cp.empty(n)
         kind = self._dev(ps.kind, cp.uint8)
         head = (np.int64(g.n), np.int64(n), g.order, kind, P, V, T, g.scell, g.ranges)
         av = (r(cfg.alpha), r(cfg.beta), r(cfg.eps), r(cfg.alpha_tc))
@@ -814,7 +821,7 @@ class GPUBackend:
         guard = self.guard if self.guard is not None and self.guard.shape[0] == n else None
         if self.scheme_name == "KD":
             self._launch("rhs", "rhs_kd", g.n, *head, Hw, r(self.normf), *av, HZ,
-                         r(self.sigma), *lists, AS, dv, de, vsig)
+                         r(self.sigma), *lists, AS, dv, de, vsig, hdot)
             out = {"vsig": vsig}
         else:
             S = cp.empty(n)
@@ -823,18 +830,22 @@ class GPUBackend:
                          r(self.w0), *av, r(cfg.eps_df), r(cfg.s_floor), HZ, r(self.sigma),
                          r(cfg.get("df_kd_jump", 0.0)), r(cfg.get("df_kd_s", 0.0)), *lists,
                          AS, guard if guard is not None else self._tail_dummies()[1],
-                         np.int32(guard is not None), fallback, dv, de, vsig, S)
+                         np.int32(guard is not None), fallback, dv, de, vsig, S, hdot)
             out = {"vsig": vsig, "S": S, "fallback": fallback}
         if guard is not None:
             out["guard"] = guard
         if host:
             ps.dv[:n] = dv[:n].get()
             ps.de[:n] = de[:n].get()
+            if self.adaptive:
+                ps.hdot[:n] = hdot[:n].get()
             return {k: v.get() for k, v in out.items()}
         if dv is not ps.dv:
             ps.dv[:n] = dv[:n]
         if de is not ps.de:
             ps.de[:n] = de[:n]
+        if self.adaptive and hdot is not ps.hdot:
+            ps.hdot[:n] = hdot[:n]
         return out
 
     def _counts(self, ps):

@@ -46,7 +46,7 @@ import numpy as np
 from .. import __version__
 from ..particles import FIELDS, SNAPSHOT_FIELDS, ParticleSet
 from .snapshot import (FORMAT, PART_FORMAT, SnapshotError, _one_line, decode_attrs,
-                       open_snapshot)
+                       open_snapshot, stored_fields)
 
 MODES = ("serial", "mpio", "virtual")
 #: most bytes one rank moves in one HDF5 write call (MPI-IO counts are C ints)
@@ -470,9 +470,9 @@ def _read_rows(f, n, dim, comm, domain_rank_of, chunk_rows):
         else:
             bounds = (np.arange(comm.size + 1) * n) // comm.size
         lo, hi = int(bounds[comm.rank]), int(bounds[comm.rank + 1])
-        arrays = {k: g[k][lo:hi] for k in SNAPSHOT_FIELDS}
+        arrays = {k: g[k][lo:hi] for k in stored_fields(g)}
     else:
-        pieces = {k: [] for k in SNAPSHOT_FIELDS}
+        pieces = {k: [] for k in stored_fields(g)}
         x = g["x"]
         for a in range(0, n, chunk_rows):
             b = min(a + chunk_rows, n)
@@ -483,7 +483,7 @@ def _read_rows(f, n, dim, comm, domain_rank_of, chunk_rows):
             lo, hi = a + int(mine[0]), a + int(mine[-1]) + 1  # one contiguous read
             every = len(mine) == hi - lo  # all rows in [lo, hi): no copy by index
             sel = slice(None) if every else mine - (lo - a)
-            for k in SNAPSHOT_FIELDS:
+            for k in pieces:
                 if k == "x":
                     pieces[k].append(xa[lo - a: hi - a] if every else xa[mine])
                 else:

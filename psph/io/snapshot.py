@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..particles import FIELDS, SNAPSHOT_FIELDS
+from ..particles import FIELDS, OPTIONAL_FIELDS, SNAPSHOT_FIELDS
 
 FORMAT = "psph-snapshot-1"
 #: ``format`` attribute of one rank's part file of a virtual-dataset snapshot
@@ -45,6 +45,12 @@ class SnapshotError(ValueError):
 
 def _one_line(exc) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def stored_fields(g) -> tuple:
+    """The SNAPSHOT_FIELDS the group ``g`` (particles/) holds: all but an OPTIONAL_FIELDS
+    one that an older snapshot lacks (a restart reads it as 0)."""
+    return tuple(k for k in SNAPSHOT_FIELDS if k in g or k not in OPTIONAL_FIELDS)
 
 
 def write_snapshot(path, ps, comm, attrs: dict, mode: str = "auto", xdmf: bool = True) -> Path:
@@ -75,7 +81,8 @@ def check_snapshot(f, path, deep: bool = True) -> tuple[int, int]:
     if fmt != FORMAT:
         raise SnapshotError(f"{name} has format {fmt!r}, expected {FORMAT!r}")
     g = f.get("particles")
-    missing = [k for k in SNAPSHOT_FIELDS if g is None or k not in g]
+    missing = [k for k in SNAPSHOT_FIELDS
+               if g is None or (k not in g and k not in OPTIONAL_FIELDS)]
     if missing:
         raise SnapshotError(f"{name} lacks dataset(s) " + ", ".join(f"particles/{k}" for k in missing))
     x = g["x"]
@@ -85,7 +92,7 @@ def check_snapshot(f, path, deep: bool = True) -> tuple[int, int]:
     if "dim" in f.attrs and int(f.attrs["dim"]) != dim:
         raise SnapshotError(f"{name}: attribute dim = {int(f.attrs['dim'])} but particles/x "
                             f"has {dim} columns")
-    for k in SNAPSHOT_FIELDS:
+    for k in stored_fields(g):
         d = g[k]
         want = (n, dim) if FIELDS[k] == "vec" else (n,)
         if d.shape != want:
@@ -109,7 +116,7 @@ def _check_parts(f, path) -> None:
     want = f.attrs.get("write_id")
     want = want.decode() if isinstance(want, bytes) else want
     seen = set()
-    for k in SNAPSHOT_FIELDS:
+    for k in stored_fields(f["particles"]):
         d = f["particles"][k]
         if not d.is_virtual:
             continue
@@ -173,7 +180,7 @@ def verify_snapshot(path, chunk_rows: int = 1 << 20) -> None:
     name = repr(str(path))
     with f:
         g = f["particles"]
-        for k in SNAPSHOT_FIELDS:
+        for k in stored_fields(g):
             d = g[k]
             for a in range(0, max(n, 1), chunk_rows):
                 try:
@@ -195,7 +202,8 @@ def read_snapshot(path) -> dict:
     f, _, _ = open_snapshot(path)
     try:
         with f:
-            out = {k: f["particles"][k][...] for k in SNAPSHOT_FIELDS}
+            g = f["particles"]
+            out = {k: g[k][...] for k in stored_fields(g)}
             attrs = decode_attrs(f)
     except (OSError, KeyError, ValueError) as exc:
         raise SnapshotError(f"{str(path)!r} cannot be read ({_one_line(exc)})") from None

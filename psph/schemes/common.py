@@ -197,6 +197,23 @@ def kernel_f_h(r, h, sigma, n, gc, dim):
     return kernel_f(r * inv, n, gc) * nf
 
 
+@njit(cache=True, inline="always")
+def h_rate(hv, hr):
+    """d ln H_a / dt of the closure's H_a along the flow (h_mode = adaptive), from the
+    rhs pair sums hv = sum_b m_b f~_ab v_ab . r_ab and hr = sum_b m_b f~_ab r_ab^2
+    (f~ = dW~/dr / r of the base kernel at H_a, any positive factor: it cancels).
+
+    The closure holds F = sigma sum_b m_b w~(r_ab / H_a) at m_a eta^d, so dF/dt = 0 along
+    the flow: dF/dt|_H = (sigma / H^2) sum m g~ v_ab . r_ab and dF/dH = -(sigma / H^3)
+    sum m g~ r^2, whence d ln H / dt = hv / hr (exactly alpha for v = alpha x; div v / d for any
+    linear field on an isotropic neighbourhood). 0 where no neighbour
+    lies within H_a. The driver predicts the next closure's starting H_a from it
+    (Simulation._predict_h), so that most particles accept the first pass."""
+    if hr < 0.0:
+        return hv / hr
+    return 0.0
+
+
 # status codes of density_adaptive, per particle
 H_OK = 0
 H_NEEDS_WIDER = 1   # the closure's root lies beyond the search radius h_search
