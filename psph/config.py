@@ -122,8 +122,8 @@ RUN_PARAMS = (
           "the largest H_a; a closure that needs more doubles both and repeats",
           float, minimum=1.0, strict_min=True),
     Param("h_predict", True, "h_mode = adaptive: start each closure from H_a (1 + dt "
-          "d ln H_a/dt), the rate from the last evaluation's pair sums (its first pass "
-          "then accepts where the flow is smooth; false: from the last H_a)", bool),
+          "hdot), hdot = d ln H_a/dt between the last two evaluations (its first pass then "
+          "accepts where the flow is smooth; false: from the last H_a)", bool),
     nonneg("t_end", 0.2, "end time"),
     positive("dt", 1e-4, "time step (dt_mode = fixed) or its upper bound (courant)"),
     Param("dt_mode", "fixed", "fixed dt, or Courant-limited dt = cfl (H/2) / max vsig",
@@ -224,12 +224,20 @@ RUN_PARAMS = (
     Param("gpu_dtype", "float64", "GPU arithmetic: float64, float32, or mixed (pair "
           "arithmetic float32 relative to particle a, sums and particle data float64; "
           "positions stay float64)", str, choices=("float64", "float32", "mixed")),
-    Param("gpu_nsub", 2, "GPU grid cells per H (2: fewer candidates; 1: the CPU grid, same sums)",
-          int, choices=(1, 2)),
+    Param("gpu_nsub", 2, "GPU grid cells per H (2: fewer candidates; 1: the CPU grid, same "
+          "sums; 3: fewer candidates still, (2 nsub + 1)^(d-1) rows of cells each)",
+          int, choices=(1, 2, 3)),
     Param("gpu_lists", True, "GPU, h_mode = adaptive: per-particle neighbour lists from the "
           "closure's first pass, walked by its later passes and the rhs (same sums as the "
           "grid walk, fewer candidates; on an H100, 16M sphere KD C4O4: 1.36e8 updates/s "
           "against 1.08e8 without; false: the grid walk)", bool),
+    Param("gpu_split", True, "GPU, h_mode = adaptive: the H_a closure in two launches, "
+          "its first pass over every particle, then its later passes over the few still "
+          "pending, compacted (false: one launch, whose warps wait for their slowest "
+          "lane; the same results)", bool),
+    Param("gpu_maxrreg", 80, "GPU: register cap of the rhs kernels (80: 24 warps per SM "
+          "on an H100; 0: the compiler's choice; a higher cap trades occupancy for fewer "
+          "register spills)", int, choices=(0, 64, 72, 80, 96, 112, 128, 168, 255)),
     Param("gpu_fused", True, "GPU: an evaluation's checks, time-step reductions and kept "
           "state in two fused kernels (psph/backends/step.cu; false: CuPy array "
           "operations, the same values)", bool),

@@ -331,7 +331,8 @@ class Simulation:
         else:
             ps.drop_halos()
         width = self._search_radius()  # (from the H_a before the prediction, on every backend)
-        if tau and self.adaptive and self.cfg.get("h_predict", True):
+        predict = bool(tau) and self.adaptive and self.cfg.get("h_predict", True)
+        if predict:
             self._predict_h(tau)
         widen = 0
         old = None
@@ -374,20 +375,39 @@ class Simulation:
                     ps.H[:ps.n_owned] = h_before
                 continue
             widen, width = widen + 1, min(2.0 * width, self.h_limit)
+        if predict:
+            self._h_rate(tau)
         self._exact_cells = False
         self._check_dt()
         return old
 
     def _predict_h(self, tau) -> None:
         """The closure's starting H_a: H_a exp(tau hdot) to first order, H_a (1 + tau
-        hdot) with the factor kept within [1 / h_grow, h_grow] (hdot of the last
-        evaluation, psph.schemes.common.h_rate; 0 for FROZEN particles, whose H stays).
-        Only the start changes: the closure still converges to h_tol from it, but where
-        the prediction is within h_tol (smooth flow) its first pass accepts."""
+        hdot) with the factor kept within [1 / h_grow, h_grow]; hdot = d ln H_a / dt
+        between the last two evaluations that predicted (:meth:`_h_rate`; 0 at the
+        start and for FROZEN particles, whose H stays). Only the start changes: the
+        closure still converges to h_tol from it, but where the flow changes H_a
+        smoothly the prediction is within h_tol and the closure's first pass accepts
+        (measured: tools/NOTES.md, session 12). Until :meth:`_h_rate`, ps.hdot holds
+        the H_a before the prediction (no other copy: 8 bytes a particle less)."""
         ps, n, g = self.ps, self.ps.n_owned, self.cfg.h_grow
         xp = ps.xp
-        f = 1.0 + tau * ps.hdot[:n]
-        ps.H[:n] *= xp.clip(f, 1.0 / g, g)
+        f = xp.clip(1.0 + tau * ps.hdot[:n], 1.0 / g, g)
+        ps.hdot[:n] = ps.H[:n]
+        ps.H[:n] *= f
+
+    def _h_rate(self, tau) -> None:
+        """hdot = ln(H_a / H_a before) / tau after a closure that started from a
+        prediction: the secant of ln H_a over the time tau between this evaluation and
+        the last one (rk2's second evaluation, at the same time as its first, neither
+        predicts nor updates hdot). Free of pair sums; a closure's own rate from its
+        sums (d F / dt = 0 along the flow) would read every neighbour's velocity in
+        every pass, which cost more on the GPU than the passes it saved (NOTES.md)."""
+        ps, n = self.ps, self.ps.n_owned
+        xp = ps.xp
+        before = ps.hdot[:n]
+        ratio = xp.where(before > 0.0, ps.H[:n] / xp.where(before > 0.0, before, 1.0), 1.0)
+        ps.hdot[:n] = xp.log(ratio) / tau
 
     def _closure(self, width, widen):
         """Halos of width ``width``, the grid and the density (the H_a closure in

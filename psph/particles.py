@@ -20,9 +20,11 @@ Fields (names as in the equations and in the HDF5 snapshots):
     zeta grad-h factor of the adaptive KD force, grad_a W_ab(H_a) + zeta_a grad_a
          W~_ab(H_a) (W~ the base kernel; see psph.schemes.common.density_adaptive);
          0 in fixed mode; recomputed every evaluation, not stored
-    hdot d ln H_a / dt of the last evaluation (h_mode = adaptive; 0 in fixed mode and for
-         FROZEN particles): the driver starts the next closure from H_a (1 + dt hdot),
-         so it is stored in snapshots (psph.schemes.common.h_rate)
+    hdot d ln H_a / dt between the last two evaluations (h_mode = adaptive, h_predict;
+         0 in fixed mode, at the start and for FROZEN particles): the driver starts the
+         next closure from H_a (1 + dt hdot), so it is stored in snapshots
+         (psph.driver.Simulation._h_rate; during an evaluation it holds the H_a before
+         the prediction)
     av_s AV switch factor s_a of av_switch = balsara (alpha_ab = alpha (s_a + s_b) / 2,
          psph.schemes.common.balsara_switch); 1 (constant alpha) otherwise and for
          FROZEN particles; recomputed every evaluation, not stored

@@ -363,35 +363,12 @@ def test_df_fallback_is_the_kd_force_at_a_jump(h_mode):
     np.testing.assert_allclose(out["DF"][0][fb], kd, rtol=1e-12, atol=1e-12 * np.abs(kd).max())
 
 
-@pytest.mark.parametrize("dim,n,h_over_dx", LINEAR)
-@pytest.mark.parametrize("kernel", ["C2O2", "C4O4", "C6O6"])
-@pytest.mark.parametrize("scheme", ["KD", "DF"])
-def test_h_rate_of_linear_flows(dim, n, h_over_dx, kernel, scheme):
-    """hdot = d ln H_a / dt from the rhs pair sums (psph.schemes.common.h_rate): alpha
-    for the uniform expansion v = alpha (x - c) + u, whatever H_a (random +-20 %: each
-    sum uses H_a only); 0 for a shear (2D, 3D), whose pair terms cancel on a lattice.
-    A sign or factor error in the sums, or the run's kernel in place of the base one
-    (not proportional to it), fails."""
-    x, c, H, deep, g, A, p, v, dx = linear_case(dim, n, h_over_dx, irregular=True)
-    rho = np.full(len(x), 1.3)
-    alpha, u = 0.7, np.arange(1, dim + 1) * 0.3
-    flows = [("expansion", alpha * (x - c) + u, alpha)]
-    if dim > 1:
-        shear = np.zeros_like(x)
-        shear[:, 0] = 0.9 * (x[:, 1] - c[1])
-        flows.append(("shear", shear, 0.0))
-    cfg = adaptive_cfg(kernel=kernel, scheme=scheme, av=False, ac=False, gamma=1.4, **PURE_DF)
-    for name, vel, want in flows:
-        ps = ParticleSet(dim, x=x, v=vel, m=rho * dx ** dim, rho=rho, e=p / (0.4 * rho), H=H)
-        evaluate(ps, cfg, density=False, width=H.max() * 1.01)
-        np.testing.assert_allclose(ps.hdot[: len(x)][deep], want, rtol=0, atol=1e-12, err_msg=name)
-
-
 def test_h_prediction_lets_the_first_pass_accept():
     """The expanding sphere with steps small enough for the first-order prediction H_a
     (1 + dt hdot) to fall within h_tol: the closure's mean iterations per particle fall
     from about 2 (start from the last H_a) to about 1; the physics is the same within
-    the closure's tolerance."""
+    the closure's tolerance. Measured: 1.557 where the closure accepted h (its H_a off
+    the root by up to h_tol, so the secant's prediction was too), below 1.1 with h + s."""
     out = {}
     for predict in (True, False):
         sim = run("sphere", n_particles=4000, n_ngb=60, t_end=0.02, cfl=0.03, scheme="KD",
@@ -404,3 +381,30 @@ def test_h_prediction_lets_the_first_pass_accept():
     assert out[True].step_no == out[False].step_no
     rel = np.abs(a.H[: a.n_owned] / b.H[: b.n_owned] - 1).max()
     assert rel < 1e-4, rel
+    assert np.abs(b.hdot).max() == 0.0  # (without the prediction no rate is kept)
+
+
+@pytest.mark.parametrize("integrator", ["leapfrog", "rk2"])
+def test_h_rate_follows_the_homologous_expansion(integrator):
+    """hdot (the secant of ln H_a between evaluations, psph.driver.Simulation._h_rate)
+    in the sphere's interior, where rho = rho0 (R0/R)^3 is uniform and so H_a ~ R(t):
+    d ln H_a / dt = Rdot / R of the exact solution at the secant's midpoint t - dt/2
+    (measured within 2.2 % (leapfrog) and 0.6 % (rk2) with these 10 steps of dt =
+    0.015, over which Rdot / R itself changes by 5 %). A sign or a factor of 2 in tau
+    (rk2's second evaluation counted as an interval) fails; H_a's noise of size h_tol
+    (h accepted in place of h + s) fails the test above."""
+    sim = run("sphere", n_particles=4000, n_ngb=60, t_end=0.15, scheme="KD",
+              integrator=integrator)
+    dts = []
+    step = sim.step
+    sim.step = lambda dt: (dts.append(dt), step(dt))[1]
+    sim.run()
+    ps, n = sim.ps, sim.ps.n_owned
+    tm = sim.t - 0.5 * dts[-1]
+    R = float(sim.scene.exact.R(sim.t))
+    want = float(sim.scene.exact.Rdot(tm) / sim.scene.exact.R(tm))
+    inner = np.linalg.norm(ps.x[:n], axis=1) < 0.5 * R
+    got = ps.hdot[:n][inner]
+    assert inner.sum() > 200 and want > 0.1, (inner.sum(), want)
+    assert abs(got.mean() / want - 1) < 0.04, (got.mean(), want)
+    assert np.abs(got / want - 1).max() < 0.06, (got.min(), got.max(), want)

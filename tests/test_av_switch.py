@@ -181,7 +181,10 @@ def test_numba_matches_numpy(dim, h_mode):
     scale = np.abs(div[fl]).max()
     assert np.abs(b.div[: ps.n_owned][fl] - div[fl]).max() < 1e-12 * scale
     assert np.abs(b.curl[: ps.n_owned][fl] - curl[fl]).max() < 1e-12 * max(scale, 1e-300)
-    np.testing.assert_allclose(ps.av_s[: ps.n_owned], s, rtol=1e-11, atol=1e-14)
+    # (adaptive: div v, curl v are formed at the closure's last h, within h_tol = 1e-12
+    # of the H_a = h + s the reference uses; s = |div| / (|div| + |curl| + ...) moves
+    # them by up to 2e-11 where div and curl nearly cancel)
+    np.testing.assert_allclose(ps.av_s[: ps.n_owned], s, rtol=1e-10, atol=1e-14)
     assert 0.05 / 0.8 <= ps.av_s[: ps.n_owned].min() and ps.av_s[: ps.n_owned].max() <= 1.0
     assert (ps.av_s[: ps.n_owned][~fl] == 1.0).all()
 

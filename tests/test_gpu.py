@@ -281,6 +281,8 @@ VARIANTS = {
     "compact walk": dict(compact=True),
     "cpu grid, compact walk": dict(nsub=1, compact=True),
     "maxrreg 80": dict(maxrreg=80),
+    "maxrreg 128": dict(maxrreg=128),
+    "three cells per H": dict(nsub=3),
 }
 
 
@@ -515,8 +517,6 @@ def _run_both_adaptive(dim, kernel, scheme, seed, grow=0.0, cpu_opts=None, cfg_o
         err[f] = _rel(dg[f], dc[f])
     gdv, cdv, gde, cde = pg.dv[:n], pc.dv[:n], pg.de[:n], pc.de[:n]
     err["dv_plain"], err["de_plain"] = _rel(gdv, cdv), _rel(gde, cde)
-    assert np.abs(pc.hdot[:n]).max() > 0  # (the random velocities give rates to compare)
-    err["hdot"] = _rel(pg.hdot[:n], pc.hdot[:n])
     if scheme == "DF":  # as in _run_both: the sums before the division by S_a
         err["dv"] = _rel(gdv * dg["S"][:, None], cdv * dc["S"][:, None])
         err["de"] = _rel(gde * dg["S"], cde * dc["S"])
@@ -596,6 +596,38 @@ def test_adaptive_lists_equal_grid_walk(dim, scheme, cap):
         g = LAST_GRID["gpu"]
         assert g.K == (cap or g.K) and g.K > 0
         assert max(err.values()) == 0.0, (grow, err)
+
+
+@needs_gpu
+@pytest.mark.parametrize("dim", [1, 3])
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_adaptive_split_equals_one_launch(dim, scheme):
+    """gpu_split: the closure's first pass over all particles, then its later passes
+    over the pending ones (compacted) gives bit for bit what one launch gives (H, rho,
+    zeta, iterations), with and without lists and bracket tops; these sets start
+    at H_a = H / 2, so every closure is pending after its first pass."""
+    for kernel in ("C2O2", "C6O4"):
+        for grow, lists in ((0.0, False), (1.7, True)):
+            err = _run_both_adaptive(dim, kernel, scheme, seed=980 + dim, grow=grow,
+                                     cpu_opts={"split": False, "lists": lists},
+                                     split=True, lists=lists)
+            assert max(err.values()) == 0.0, (kernel, grow, err)
+    dev, ps, H, grow = LAST_GRID["run"]
+    assert dev.split
+    dev.neighbours(ps, H, grow)
+    assert np.asarray(dev.density(ps)["iters"]).max() > 1
+
+
+@needs_gpu
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_adaptive_three_cells_per_h(scheme):
+    """gpu_nsub = 3 in adaptive mode (cells of h_search / 3, lists and bracket tops on):
+    the same sums as numba to rounding."""
+    for dim in (2, 3):
+        err = _run_both_adaptive(dim, "C6O4", scheme, seed=995 + dim, grow=1.7, nsub=3,
+                                 lists=True)
+        bad = _checked(err, dict.fromkeys(err, FLOAT64_TOL))
+        assert not bad, (dim, bad)
 
 
 def test_adaptive_sources_compile():

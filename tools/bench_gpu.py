@@ -171,7 +171,7 @@ def bench_one(n_target, dtype, scheme, kernel_name, nsub, compact, maxrreg, repe
     H = H_OVER_DX * dx
     kernel = get_kernel(kernel_name, 3)
     b = GPUBackend(kernel, make_cfg(scheme, kernel_name, H), dtype=dtype, nsub=nsub,
-                   compact=compact, maxrreg=maxrreg or None)
+                   compact=compact, maxrreg=int(maxrreg or 0))
     n = ps.n
     dt = 1e-4
     ev = [cp.cuda.Event() for _ in range(len(STAGES) + 1)]

@@ -343,7 +343,7 @@ class CPUBackend:
                             self.H, self.n, self.gc, self.normf, cfg.av, cfg.alpha, cfg.beta,
                             cfg.eps, cfg.ac, cfg.alpha_tc, self.gc_av, self.own_av,
                             self.adaptive, ps.H, ps.zeta, Hs, srt(ps.zeta), self.sigma,
-                            self.gcb, self.high_order, *sw, ps.dv, ps.de, vsig, ps.hdot)
+                            self.gcb, self.high_order, *sw, ps.dv, ps.de, vsig)
             return self._with_guard({"vsig": vsig}, n)
         S = np.empty(n)
         fallback = np.zeros(n, np.uint8)
@@ -352,8 +352,7 @@ class CPUBackend:
                         cfg.av, cfg.alpha, cfg.beta, cfg.eps, cfg.ac, cfg.alpha_tc,
                         cfg.eps_df, cfg.s_floor, cfg.df_norm == "moment", self.gc_av,
                         self.adaptive, ps.H, Hs, self.sigma, cfg.df_kd_jump, cfg.df_kd_s,
-                        self._guard_of(n), self.gcb, *sw, ps.dv, ps.de, vsig, S, fallback,
-                        ps.hdot, self.own_av or not self.high_order)
+                        self._guard_of(n), self.gcb, *sw, ps.dv, ps.de, vsig, S, fallback)
         return self._with_guard({"vsig": vsig, "S": S, "fallback": fallback}, n)
 
     def _guard_of(self, n):

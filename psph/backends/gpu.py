@@ -318,21 +318,25 @@ class GPUBackend:
                the direct loop. Both form the same sums.
     ``fmad``   let the compiler fuse a * b + c (default True); False makes every
                operation the numba loop's, so with nsub = 1 results are bit-identical.
-    ``maxrreg`` register cap of the rhs kernels (default 80: 24 warps per SM instead of
-               16 at the compiler's 117, small spills, rhs 18% faster on an H100;
-               None: the compiler's choice).
+    ``maxrreg`` register cap of the rhs kernels (default ``cfg.gpu_maxrreg``, 80: 24
+               warps per SM instead of 16 at the compiler's 117, small spills, rhs 18%
+               faster on an H100 in fixed H; 0: the compiler's choice).
     ``lists``  adaptive mode: per-particle neighbour lists written by the closure's
                first pass and walked by its later passes and the rhs (default
                ``cfg.gpu_lists``, True; off with ``compact``). Their capacity
                follows the longest list of the last evaluation (+15 %), within
                ``list_mem`` (default 0.3) of the device memory; a longer list is not
                used (that particle walks the grid's candidates): same sums either way.
+    ``split``  adaptive mode: the closure as two launches, its first pass over every
+               particle, then its later passes over those still pending, compacted
+               (default ``cfg.gpu_split``, True); False: one launch, whose warps wait
+               for their slowest lane. The same results either way.
     """
 
     name = "gpu"
 
     def __init__(self, kernel, cfg, dtype=None, nsub=None, fmad=True, compact=False,
-                 maxrreg=80, lists=None, list_mem=0.3, list_cap=None):
+                 maxrreg=None, lists=None, list_mem=0.3, list_cap=None, split=None):
         import cupy
 
         self.cp = cupy
@@ -383,10 +387,15 @@ class GPUBackend:
         self.rho_guard = (float(cfg.get("rho_guard", 0.0))
                           if self.adaptive and not kernel.name.endswith("O2") else 0.0)
         self.guard = None
+        # the closure split into a first pass over all particles and the later passes
+        # over the few still pending (gpu_split)
+        self.split = bool(cfg.get("gpu_split", True)) if split is None else bool(split)
         srcs = build_sources(d, kernel.name, cfg.scheme, cfg.av, cfg.ac, self.dtype, self.nsub,
                              compact, cfg.get("av_kernel", "same"), cfg.get("df_norm", "S"),
                              self.adaptive, self.av_switch)
         opts = nvrtc_options(fmad)
+        if maxrreg is None:
+            maxrreg = int(cfg.get("gpu_maxrreg", 80))
         rhs_opts = opts + ((f"--maxrregcount={int(maxrreg)}",) if maxrreg else ())
         self._mod = {k: _module(src, rhs_opts if k == "rhs" else opts) for k, src in srcs.items()}
         self._fn = {}
@@ -715,12 +724,33 @@ class GPUBackend:
         Hs = H[g.order].astype(self.real)  # the sorted H before the closure (list radii)
         lists = cp.empty(K * g.n if K else 1, cp.int32)
         lcount = cp.empty(g.n if K else 1, cp.int32)
-        guard = cp.zeros(n if self.rho_guard > 0.0 else 1, cp.uint8)
-        self._launch("density", "density_adaptive", g.n, np.int64(g.n), np.int64(n), g.order,
-                     kind, P, g.scell, g.ranges, self._r(self.sigma), self._r(self.eta_d),
-                     self._r(cfg.h_tol), np.int32(cfg.h_iter_max), self._r(self.h_search),
-                     self._r(self.grow), Hs, lists, lcount, np.int32(K), H, rho, zeta,
-                     status, iters, self._r(self.rho_guard), guard, *grad)
+        # (the kernel writes every owned flag where the guard is on)
+        guard = cp.empty(n, cp.uint8) if self.rho_guard > 0.0 else self._tail_dummies()[1]
+        args = (np.int64(g.n), np.int64(n), g.order, kind, P, g.scell, g.ranges,
+                self._r(self.sigma), self._r(self.eta_d), self._r(cfg.h_tol),
+                np.int32(cfg.h_iter_max), self._r(self.h_search), self._r(self.grow), Hs,
+                lists, lcount, np.int32(K), H, rho, zeta, status, iters,
+                self._r(self.rho_guard), guard, *grad)
+        if self.split and cfg.h_iter_max > 1 and g.n:
+            # first pass over all; its pending closures compacted (an inclusive scan, no
+            # host read: their count stays on the device); the later passes over those
+            st = [cp.empty(g.n, self.real) for _ in range(3)]
+            pend = cp.empty(g.n, cp.int32)
+            dummy_i = self._tail_dummies()[3]
+            self._launch("density", "density_adaptive", g.n, *args, np.int32(1), *st, pend,
+                         dummy_i, dummy_i)
+            scan = cp.cumsum(pend, dtype=cp.int32)
+            idx = cp.empty(g.n, cp.int32)
+            self._launch("density", "closure_pending", g.n, np.int64(g.n), pend, scan, idx)
+            del pend
+            self._launch("density", "density_adaptive", g.n, *args, np.int32(2), *st,
+                         dummy_i, idx, scan[g.n - 1:])
+            del st, scan, idx
+        else:
+            dummy_r = cp.zeros(1, self.real)
+            dummy_i = self._tail_dummies()[3]
+            self._launch("density", "density_adaptive", g.n, *args, np.int32(0), dummy_r,
+                         dummy_r, dummy_r, dummy_i, dummy_i, dummy_i)
         self.guard = guard if self.rho_guard > 0.0 else None
         del Hs
         g.lists, g.lcount, g.K = lists, lcount, K
@@ -800,13 +830,6 @@ class GPUBackend:
         else:
             de = cp.empty(n)
         vsig = cp.empty(n)
-        # hdot (adaptive): straight into a contiguous cupy ps.hdot, else a buffer
-        if not self.adaptive:
-            hdot = self._tail_dummies()[0]
-        elif not host and ps.hdot.flags.c_contiguous and ps.hdot.dtype == cp.float64:
-            hdot = ps.hdot
-        else:
-            hdot = cp.empty(n)
         kind = self._dev(ps.kind, cp.uint8)
         head = (np.int64(g.n), np.int64(n), g.order, kind, P, V, T, g.scell, g.ranges)
         av = (r(cfg.alpha), r(cfg.beta), r(cfg.eps), r(cfg.alpha_tc))
@@ -821,7 +844,7 @@ class GPUBackend:
         guard = self.guard if self.guard is not None and self.guard.shape[0] == n else None
         if self.scheme_name == "KD":
             self._launch("rhs", "rhs_kd", g.n, *head, Hw, r(self.normf), *av, HZ,
-                         r(self.sigma), *lists, AS, dv, de, vsig, hdot)
+                         r(self.sigma), *lists, AS, dv, de, vsig)
             out = {"vsig": vsig}
         else:
             S = cp.empty(n)
@@ -830,22 +853,18 @@ class GPUBackend:
                          r(self.w0), *av, r(cfg.eps_df), r(cfg.s_floor), HZ, r(self.sigma),
                          r(cfg.get("df_kd_jump", 0.0)), r(cfg.get("df_kd_s", 0.0)), *lists,
                          AS, guard if guard is not None else self._tail_dummies()[1],
-                         np.int32(guard is not None), fallback, dv, de, vsig, S, hdot)
+                         np.int32(guard is not None), fallback, dv, de, vsig, S)
             out = {"vsig": vsig, "S": S, "fallback": fallback}
         if guard is not None:
             out["guard"] = guard
         if host:
             ps.dv[:n] = dv[:n].get()
             ps.de[:n] = de[:n].get()
-            if self.adaptive:
-                ps.hdot[:n] = hdot[:n].get()
             return {k: v.get() for k, v in out.items()}
         if dv is not ps.dv:
             ps.dv[:n] = dv[:n]
         if de is not ps.de:
             ps.de[:n] = de[:n]
-        if self.adaptive and hdot is not ps.hdot:
-            ps.hdot[:n] = hdot[:n]
         return out
 
     def _counts(self, ps):

@@ -147,13 +147,6 @@ KERNEL_F_S(kernel_f_s_base, kernel_f_base)
 KERNEL_F_S(kernel_f_s_av, kernel_f_av)
 #endif
 
-__device__ __forceinline__ real h_rate(real hv, real hr)
-{
-    // d ln H_a / dt from the rhs sums hv = sum m f~ v_ab . r_ab, hr = sum m f~ r^2
-    // (psph.schemes.common.h_rate); 0 where no neighbour lies within H_a
-    return hr < R(0.0) ? hv / hr : R(0.0);
-}
-
 __device__ __forceinline__ preal viscosity_pi(preal vr, preal r2, preal H, preal eps,
                                               preal alpha, preal beta, preal cbar,
                                               preal rhobar)

@@ -197,23 +197,6 @@ def kernel_f_h(r, h, sigma, n, gc, dim):
     return kernel_f(r * inv, n, gc) * nf
 
 
-@njit(cache=True, inline="always")
-def h_rate(hv, hr):
-    """d ln H_a / dt of the closure's H_a along the flow (h_mode = adaptive), from the
-    rhs pair sums hv = sum_b m_b f~_ab v_ab . r_ab and hr = sum_b m_b f~_ab r_ab^2
-    (f~ = dW~/dr / r of the base kernel at H_a, any positive factor: it cancels).
-
-    The closure holds F = sigma sum_b m_b w~(r_ab / H_a) at m_a eta^d, so dF/dt = 0 along
-    the flow: dF/dt|_H = (sigma / H^2) sum m g~ v_ab . r_ab and dF/dH = -(sigma / H^3)
-    sum m g~ r^2, whence d ln H / dt = hv / hr (exactly alpha for v = alpha x; div v / d for any
-    linear field on an isotropic neighbourhood). 0 where no neighbour
-    lies within H_a. The driver predicts the next closure's starting H_a from it
-    (Simulation._predict_h), so that most particles accept the first pass."""
-    if hr < 0.0:
-        return hv / hr
-    return 0.0
-
-
 # status codes of density_adaptive, per particle
 H_OK = 0
 H_NEEDS_WIDER = 1   # the closure's root lies beyond the search radius h_search
@@ -231,8 +214,13 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
     has exactly one root: F(h) = rho~(h) h^d - m_a eta^d = sigma sum_b m_b w~(r/h)
     - m_a eta^d, increasing in h. Newton, F'(h) = -(sigma / h) sum_b m_b q^2 g~(q)
     (g = H^(d+2) sigma^-1 dW/dr / r), with a bisection safeguard inside the bracket
-    [lo, hi] of the signs seen; starts from H[i] (last step's value); accepts the h
-    whose sums were formed once the Newton step is below tol h. The bracket's top is
+    [lo, hi] of the signs seen; starts from H[i] (last step's value, or the driver's
+    prediction); once the Newton step s from the h of the last sums is below tol h it
+    accepts H_a = h + s (the root to O(s^2): the H_a of successive evaluations then
+    carry no noise of size tol, so the driver's secant predicts them, h_predict) with
+    rho_a and the guard's base density moved to it to first order (d rho / d h =
+    -(sigma / h^(d+1)) sum m (d w + q^2 g) from the same sums; zeta_a and div v,
+    curl v stay those of h). The bracket's top is
     min(grow H_a, h_search) (grow <= 0: h_search, the radius the grid and halos
     cover): a root beyond it sets status H_NEEDS_WIDER (the driver widens the search
     and repeats). The per-particle top bounds every H_a this evaluation can give, so
@@ -281,6 +269,7 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
         c0 = 0.0
         c1 = 0.0
         c2 = 0.0
+        s_acc = 0.0  # the accepted Newton step (H_a = h + s_acc)
         for it in range(max_iter):
             iters[i] = it + 1
             h2 = h * h
@@ -326,6 +315,8 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
                 step = h
             if abs(step) < tol * h:
                 done = True
+                if b_lo < h + step < b_hi:
+                    s_acc = step
                 break
             hn = h + step
             if not (b_lo < hn < b_hi):
@@ -347,8 +338,8 @@ def density_adaptive(n_owned, x, kind, m, xs, ms, lo, hi, sigma, n, qc, gc, qcb,
         norm = sigma
         for _ in range(dim):
             norm *= inv_h
-        H[i] = h
-        rho[i] = swh * norm
+        H[i] = h + s_acc
+        rho[i] = (swh - s_acc * inv_h * th) * norm
         if grad:
             g = norm * inv_h * inv_h / rho[i]   # sigma / h^(d+2) / rho_a
             div[i] = -sd * g

@@ -155,7 +155,13 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
                                             unsigned char* __restrict__ guard,
                                             const Vec4* __restrict__ V,
                                             double* __restrict__ div,
-                                            double* __restrict__ curl)
+                                            double* __restrict__ curl, int stage,
+                                            real* __restrict__ st_h,
+                                            real* __restrict__ st_lo,
+                                            real* __restrict__ st_hi,
+                                            int* __restrict__ pend,
+                                            const int* __restrict__ idx,
+                                            const int* __restrict__ n_pend)
 {
     // psph.schemes.common.density_adaptive: the H_a closure with the base kernel
     // (Newton, bisection safeguard, bracket top min(grow H_a, h_search); grow <= 0:
@@ -168,8 +174,16 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     // guard_frac > 0 (HIGH_ORDER, config rho_guard): where the run's kernel's density is
     // below guard_frac times the base kernel's, rho_a and zeta_a are the base kernel's
     // and guard[i] = 1 (else 0; guard is written only with guard_frac > 0).
+    // stage 0: the whole closure, thread t = sorted particle t. stage 1: its first pass
+    // only; a particle that needs more passes keeps its trial h and bracket in st_h,
+    // st_lo, st_hi (sorted index; st_hi < 0: no sign change seen yet) with pend[t] = 1
+    // (else 0) and writes nothing else but lcount. stage 2: the later passes of the
+    // pending particles only, thread u = the u-th of them (idx, their number *n_pend):
+    // warps of the few particles that are not done after one pass (the same per-particle
+    // arithmetic as stage 0, so the same results).
     // Every lane of a warp stays in the loop until all of its lanes are done.
-    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
+    const i64 u = blockIdx.x * (i64)blockDim.x + threadIdx.x;
+    const i64 t = stage == 2 ? (u < *n_pend ? (i64)idx[u] : n) : u;
     const i64 i = t < n ? order[t] : n_owned;
     const bool owned = i < n_owned;
     const bool active = owned && kind[i] != FROZEN;
@@ -188,7 +202,23 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
 #endif
     int it_count = 0;
     int cnt = -1;  // list length (-1: none)
-    for (int it = 0; it < max_iter; ++it) {
+    real s_acc = R(0.0);  // the accepted Newton step (H_a = h + s_acc)
+    int it0 = 0, it_end = max_iter;
+    if (stage == 1)
+        it_end = 1;
+    if (stage == 2) {  // resume a pending closure after its first pass
+        it0 = 1;
+        if (active) {
+            h = st_h[t];
+            b_lo = st_lo[t];
+            b_hi = st_hi[t];
+            hi_seen = b_hi > R(0.0);
+            b_hi = pabs(b_hi);
+            it_count = 1;
+            cnt = K > 0 ? lcount[t] : -1;
+        }
+    }
+    for (int it = it0; it < it_end; ++it) {
         if (!__any_sync(0xffffffffu, go))
             break;
         if (go)
@@ -292,6 +322,8 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         if (pabs(step) < tol * h) {
             done = true;
             go = false;
+            if (b_lo < h + step && h + step < b_hi)
+                s_acc = step;  // H_a = h + s: the root to O(s^2) (see common.py)
             continue;
         }
         real hn = h + step;
@@ -307,8 +339,19 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         }
         h = hn;
     }
-    if (K > 0 && t < n)
+    if (stage != 2 && K > 0 && t < n)
         lcount[t] = cnt;
+    if (stage == 1 && t < n) {
+        // still going after the first pass (with passes left): suspend, for stage 2
+        const bool later = go && max_iter > 1;
+        pend[t] = later ? 1 : 0;
+        if (later) {
+            st_h[t] = h;
+            st_lo[t] = b_lo;
+            st_hi[t] = hi_seen ? b_hi : -b_hi;
+            return;
+        }
+    }
     if (!owned)
         return;
     if (guard_frac > R(0.0))
@@ -339,8 +382,8 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     real norm = sigma;
     for (int k = 0; k < DIM; ++k)
         norm *= inv_h;
-    Hp[i] = (double)h;
-    const real rh = swh * norm;
+    Hp[i] = (double)(h + s_acc);
+    const real rh = (swh - s_acc * inv_h * th) * norm;  // rho_a moved to h + s_acc
     rho[i] = (double)rh;
 #if AV_SWITCH
     const real g = norm * inv_h * inv_h / rh;   // sigma / h^(d+2) / rho_a
@@ -348,5 +391,16 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     curl[i] = (double)(curl_norm(c0, c1, c2) * g);
 #endif
     zeta[i] = (tq > R(0.0) && done) ? (double)(th / tq) : 0.0;  // 0: H_a not set by rho_a
+}
+
+extern "C" __global__ void closure_pending(i64 n, const int* __restrict__ pend,
+                                          const int* __restrict__ scan,
+                                          int* __restrict__ idx)
+{
+    // the pending closures' sorted indices in ascending order: idx[scan[t] - 1] = t
+    // where pend[t] = 1 (scan: the inclusive scan of pend)
+    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
+    if (t < n && pend[t])
+        idx[scan[t] - 1] = (int)t;
 }
 #endif

@@ -38,12 +38,9 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const unsigned char* __restrict__ guard, int use_guard,
                                   unsigned char* __restrict__ fallback,
                                   double* __restrict__ dv, double* __restrict__ de,
-                                  double* __restrict__ vsig, double* __restrict__ S,
-                                  double* __restrict__ hdot)
+                                  double* __restrict__ vsig, double* __restrict__ S)
 {
-    // Fill dv, de, vsig and S of owned FLUID particles, and ADAPTIVE: hdot = d ln H_a
-    // / dt (h_rate, from the base kernel's gradient at H_a: the AV's own where
-    // OWN_AV or the kernel is O2; 0 for FROZEN). ``normw`` = sigma / H^d,
+    // Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
     // ``normf`` = sigma / H^(d+2), ``w0`` = W(0). Adaptive: the neighbour lists of
     // density_adaptive where complete (K > 0, see common.cuh). No early return: every
     // lane of a warp takes part in the neighbour walk (the fallback's second walk:
@@ -67,8 +64,6 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
         normw_a *= inv_Ha;
     const real soft_a = eps_df * Ha * Ha;
     real Sa = ta.x - pa.w * R(KERNEL_Q0) * normw_a;
-    real hv = R(0.0);   // sum_b m_b f~_ab(H_a) v_ab . r_ab   (h_rate)
-    real hr = R(0.0);   // sum_b m_b f~_ab(H_a) r^2
 #else
     const real inv_Ha = R(1.0) / H;
     const real normw_a = normw;
@@ -127,20 +122,10 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
             }
             p_lo = tb.y < p_lo ? tb.y : p_lo;
             p_hi = tb.y > p_hi ? tb.y : p_hi;
-#if ADAPTIVE
-            const preal fba = kernel_f_s_base(r, sa);  // (0 beyond H_a): h_rate's sums
-            hv += mb * fba * vr;
-            hr += mb * fba * r2;
-#endif
 #if USE_AV || USE_AC
 #if ADAPTIVE
             const Support sb = support_of(hzb);
-#if OWN_AV || !HIGH_ORDER
-            const preal fav_a = fba;  // gc_av is the base kernel's G: the same value
-#else
-            const preal fav_a = kernel_f_s_av(r, sa);
-#endif
-            const preal f = PR(0.5) * (fav_a + kernel_f_s_av(r, sb));
+            const preal f = PR(0.5) * (kernel_f_s_av(r, sa) + kernel_f_s_av(r, sb));
 #else
             const preal f = kernel_f_av(q) * normf_p;
 #endif
@@ -203,9 +188,6 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
         });
     if (!owned)
         return;
-#if ADAPTIVE
-    hdot[i] = active ? (double)h_rate(hv, hr) : 0.0;
-#endif
     if (!active) {  // FROZEN: S = rho - m W(0) only
         S[i] = (double)Sa;
         for (int a = 0; a < DIM; ++a)

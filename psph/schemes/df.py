@@ -45,7 +45,7 @@ as in KD.
 import numpy as np
 from numba import njit, prange
 
-from .common import (FROZEN, conductivity_theta, h_rate, kernel_f, kernel_f_h, kernel_w,
+from .common import (FROZEN, conductivity_theta, kernel_f, kernel_f_h, kernel_w,
                      pair_geometry, viscosity_pi)
 
 NAME = "DF"
@@ -58,12 +58,9 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
         H, n, qc, gc, normw, normf, w0, use_av, alpha, beta, eps, use_ac, alpha_tc,
         eps_df, s_floor, moment_norm, gc_av, adaptive, Ha_arr, Hs, sigma,
-        kd_jump, kd_s, guard, gcb, av_switch, av_s, av_ss, dv, de, vsig, S, fallback,
-        hdot, base_av):
-    """Fill dv, de, vsig and S of owned FLUID particles, and with ``adaptive`` hdot =
-    d ln H_a / dt (psph.schemes.common.h_rate, from the base kernel's gradient at H_a,
-    which is the AV's where ``base_av``: gc_av = gcb; 0 for FROZEN and in fixed mode).
-    ``normw`` = sigma / H^d, ``normf`` = sigma / H^(d+2), ``w0`` = W(0); ``gc_av`` is the kernel gradient used
+        kd_jump, kd_s, guard, gcb, av_switch, av_s, av_ss, dv, de, vsig, S, fallback):
+    """Fill dv, de, vsig and S of owned FLUID particles. ``normw`` = sigma / H^d,
+    ``normf`` = sigma / H^(d+2), ``w0`` = W(0); ``gc_av`` is the kernel gradient used
     by the AV and AC terms (the kernel's own, or the positive base kernel CkO2).
     With ``adaptive`` the support radii are ``Ha_arr`` / ``Hs`` (sorted) and H, normw,
     normf, w0 are unused (module doc). Fallback to the KD form per particle (module
@@ -81,7 +78,6 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
             dv[i, a] = 0.0
         de[i] = 0.0
         vsig[i] = 0.0
-        hdot[i] = 0.0
         Ha = Ha_arr[i] if adaptive else H
         normw_a = normw
         inv_Ha = inv_H
@@ -111,8 +107,6 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
         p_hi = p[i]
         pa_rho2 = p[i] / (rho[i] * rho[i])
         vmax = c[i]
-        hv = 0.0    # sum_b m_b f~_ab(H_a) v_ab . r_ab   (h_rate)
-        hr = 0.0    # sum_b m_b f~_ab(H_a) r^2
         for k in range(lo.shape[1]):
             for j in range(lo[i, k], hi[i, k]):
                 if j == me[i]:
@@ -141,15 +135,10 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                     p_lo = ps[j]
                 if ps[j] > p_hi:
                     p_hi = ps[j]
-                fba = 0.0
-                if adaptive:  # the base kernel's gradient at H_a (0 beyond): h_rate's sums
-                    fba = kernel_f_h(r, Ha, sigma, n, gcb, dim)
-                    hv += ms[j] * fba * vr
-                    hr += ms[j] * fba * r2
                 if use_av or use_ac:
-                    if adaptive:  # (base_av: gc_av is gcb, the same value as fba)
-                        fav_a = fba if base_av else kernel_f_h(r, Ha, sigma, n, gc_av, dim)
-                        f = 0.5 * (fav_a + kernel_f_h(r, Hb, sigma, n, gc_av, dim))
+                    if adaptive:
+                        f = 0.5 * (kernel_f_h(r, Ha, sigma, n, gc_av, dim)
+                                   + kernel_f_h(r, Hb, sigma, n, gc_av, dim))
                     else:
                         f = kernel_f(q, n, gc_av) * normf
                     rhobar = 0.5 * (rho[i] + rhos[j])
@@ -170,8 +159,6 @@ def rhs(n_owned, x, v, e, rho, p, c, m, kind, me,
                 w = c[i] + cs[j] - 3.0 * min(0.0, vr / r)
                 if w > vmax:
                     vmax = w
-        if adaptive:
-            hdot[i] = h_rate(hv, hr)
         Sa = S[i]
         fallback[i] = 0
         guarded = guard.shape[0] > 0 and guard[i] != 0

@@ -27,10 +27,9 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const int* __restrict__ lcount, int K,
                                   const real* __restrict__ AS,
                                   double* __restrict__ dv, double* __restrict__ de,
-                                  double* __restrict__ vsig, double* __restrict__ hdot)
+                                  double* __restrict__ vsig)
 {
-    // Fill dv, de and the signal speed vsig of owned FLUID particles (0 for FROZEN),
-    // and ADAPTIVE: hdot = d ln H_a / dt (h_rate; 0 for FROZEN).
+    // Fill dv, de and the signal speed vsig of owned FLUID particles (0 for FROZEN).
     // ``normf`` = sigma / H^(d+2). With OWN_AV the AV and AC terms use the kernel
     // gradient kernel_f_av (the positive base kernel CkO2). AV_SWITCH: Pi_ab times
     // (s_a + s_b) / 2, AS = the sorted switch factors av_s. Adaptive: the neighbour
@@ -64,8 +63,6 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     const preal Ha = PR(hza.x);
     const preal za = PR(hza.y);
     const Support sa = support_of(hza);
-    real hv = R(0.0);   // sum_b m_b f~_ab(H_a) v_ab . r_ab   (h_rate)
-    real hr = R(0.0);   // sum_b m_b f~_ab(H_a) r^2
 #endif
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
     for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
@@ -111,8 +108,6 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
 #endif
 #endif
             const preal coef = mb * (pa_rho2_p * f + pb_rho2 * fb_ + pi_ab * fa);
-            hv += mb * fba * vr;
-            hr += mb * fba * r2;
 #else
             const preal f = kernel_f(r * inv_H) * normf_p;
             const preal rhobar = PR(0.5) * (rho_a + rho_b);
@@ -157,7 +152,4 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
         dv[i * DIM + (DIM > 2 ? 2 : 0)] = (double)acc2;
     de[i] = (double)(pa_rho2 * work_p + heat);
     vsig[i] = (double)vmax;
-#if ADAPTIVE
-    hdot[i] = active ? (double)h_rate(hv, hr) : 0.0;
-#endif
 }

@@ -24,8 +24,8 @@ mu_ab with Hbar = (H_a + H_b) / 2. For an O2 kernel G_a = grad W(H_a) / Omega_a.
 import numpy as np
 from numba import njit, prange
 
-from .common import (FROZEN, conductivity_theta, h_rate, kernel_f, kernel_f_h,
-                     pair_geometry, viscosity_pi)
+from .common import (FROZEN, conductivity_theta, kernel_f, kernel_f_h, pair_geometry,
+                     viscosity_pi)
 
 NAME = "KD"
 HALO_FIELDS = ("rho", "p", "c")
@@ -37,10 +37,8 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
         xs, vs, es, ms, rhos, ps, cs, lo, hi,
         H, n, gc, normf, use_av, alpha, beta, eps, use_ac, alpha_tc, gc_av, own_av,
         adaptive, Ha_arr, zeta, Hs, zetas, sigma, gcb, high_order,
-        av_switch, av_s, av_ss, dv, de, vsig, hdot):
-    """Fill dv, de and the signal speed vsig of owned FLUID particles (0 for FROZEN),
-    and with ``adaptive`` hdot = d ln H_a / dt (:func:`psph.schemes.common.h_rate`; 0
-    for FROZEN particles and in fixed mode).
+        av_switch, av_s, av_ss, dv, de, vsig):
+    """Fill dv, de and the signal speed vsig of owned FLUID particles (0 for FROZEN).
     ``normf`` = sigma / H^(d+2). With ``own_av`` the AV and AC terms use the kernel
     gradient of ``gc_av`` (the positive base kernel CkO2) instead of the kernel's own.
     With ``adaptive`` the support radii are ``Ha_arr`` (ParticleSet order) and ``Hs``
@@ -56,7 +54,6 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
             dv[i, a] = 0.0
         de[i] = 0.0
         vsig[i] = 0.0
-        hdot[i] = 0.0
         if kind[i] == FROZEN:
             continue
         pa_rho2 = p[i] / (rho[i] * rho[i])
@@ -68,8 +65,6 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
         vmax = c[i]
         Ha = Ha_arr[i]
         za = zeta[i]
-        hv = 0.0    # sum_b m_b f~_ab(H_a) v_ab . r_ab   (h_rate)
-        hr = 0.0    # sum_b m_b f~_ab(H_a) r^2
         for k in range(lo.shape[1]):
             for j in range(lo[i, k], hi[i, k]):
                 if j == me[i]:
@@ -102,8 +97,6 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
                         if av_switch:
                             pi_ab *= 0.5 * (av_s[i] + av_ss[j])
                     coef = ms[j] * (pa_rho2 * f + ps[j] / (rhos[j] * rhos[j]) * fb_ + pi_ab * fa)
-                    hv += ms[j] * fba * vr
-                    hr += ms[j] * fba * r2
                 else:
                     if r2 >= H2 or r2 == 0.0:
                         continue
@@ -138,5 +131,3 @@ def rhs(n_owned, x, v, e, rho, p, c, kind, me,
             dv[i, 2] = acc2
         de[i] = pa_rho2 * work_p + heat
         vsig[i] = vmax
-        if adaptive:
-            hdot[i] = h_rate(hv, hr)
