@@ -235,9 +235,10 @@ RUN_PARAMS = (
           "its first pass over every particle, then its later passes over the few still "
           "pending, compacted (false: one launch, whose warps wait for their slowest "
           "lane; the same results)", bool),
-    Param("gpu_maxrreg", 80, "GPU: register cap of the rhs kernels (80: 24 warps per SM "
-          "on an H100; 0: the compiler's choice; a higher cap trades occupancy for fewer "
-          "register spills)", int, choices=(0, 64, 72, 80, 96, 112, 128, 168, 255)),
+    Param("gpu_maxrreg", "auto", "GPU: register cap of the rhs kernels (auto: 128 for "
+          "adaptive H in float64, whose rhs spilled at 80, else 80; 0: the compiler's "
+          "choice; a higher cap trades occupancy for fewer spills)", str,
+          choices=("auto", "0", "64", "72", "80", "96", "112", "128", "168", "255")),
     Param("gpu_fused", True, "GPU: an evaluation's checks, time-step reductions and kept "
           "state in two fused kernels (psph/backends/step.cu; false: CuPy array "
           "operations, the same values)", bool),

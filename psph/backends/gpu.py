@@ -169,6 +169,18 @@ def av_gradient(kernel, av_kernel="same"):
     return own, gc
 
 
+def auto_maxrreg(value, adaptive, dtype) -> int:
+    """The rhs register cap of config gpu_maxrreg: an integer as given (0: the
+    compiler's choice), or ``auto``: 128 for adaptive H in float64 (its rhs needs ~108
+    (KD) / ~126 (DF) registers: at 80 it spilled 156 / 520 bytes; 16M sphere on an H100:
+    KD rhs 54.7 -> 42.9 ms, DF 77.1 -> 50.4 ms), else 80 (fixed H: 24 warps per SM
+    instead of 16 at the compiler's 117, rhs 18 % faster; fixed KD at 128: 40.9 ->
+    48.4 ms; mixed needs no more than 80; float32 not measured). tools/NOTES.md."""
+    if value in (None, "auto"):
+        return 128 if adaptive and dtype == "float64" else 80
+    return int(value)
+
+
 def build_sources(dim, kernel_name, scheme, av, ac, dtype="float64", nsub=2,
                   compact=False, av_kernel="same", df_norm="S", adaptive=False,
                   av_switch=False) -> dict:
@@ -318,9 +330,8 @@ class GPUBackend:
                the direct loop. Both form the same sums.
     ``fmad``   let the compiler fuse a * b + c (default True); False makes every
                operation the numba loop's, so with nsub = 1 results are bit-identical.
-    ``maxrreg`` register cap of the rhs kernels (default ``cfg.gpu_maxrreg``, 80: 24
-               warps per SM instead of 16 at the compiler's 117, small spills, rhs 18%
-               faster on an H100 in fixed H; 0: the compiler's choice).
+    ``maxrreg`` register cap of the rhs kernels (default ``cfg.gpu_maxrreg``, auto: see
+               :func:`auto_maxrreg`; 0: the compiler's choice).
     ``lists``  adaptive mode: per-particle neighbour lists written by the closure's
                first pass and walked by its later passes and the rhs (default
                ``cfg.gpu_lists``, True; off with ``compact``). Their capacity
@@ -395,7 +406,8 @@ class GPUBackend:
                              self.adaptive, self.av_switch)
         opts = nvrtc_options(fmad)
         if maxrreg is None:
-            maxrreg = int(cfg.get("gpu_maxrreg", 80))
+            maxrreg = auto_maxrreg(cfg.get("gpu_maxrreg", "auto"), self.adaptive, self.dtype)
+        self.maxrreg = int(maxrreg)
         rhs_opts = opts + ((f"--maxrregcount={int(maxrreg)}",) if maxrreg else ())
         self._mod = {k: _module(src, rhs_opts if k == "rhs" else opts) for k, src in srcs.items()}
         self._fn = {}

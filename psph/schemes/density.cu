@@ -322,8 +322,10 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         if (pabs(step) < tol * h) {
             done = true;
             go = false;
+#if !MIXED  // (float32 sums: s carries their noise, so mixed keeps h)
             if (b_lo < h + step && h + step < b_hi)
                 s_acc = step;  // H_a = h + s: the root to O(s^2) (see common.py)
+#endif
             continue;
         }
         real hn = h + step;
