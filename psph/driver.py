@@ -160,6 +160,7 @@ class Simulation:
         self._mood_init()
         if getattr(self.backend, "xp", np) is not np:
             self.timers.cuda = self.backend.xp.cuda  # device time per stage (events)
+            self.backend.timers = self.timers  # (and its sub-stages, e.g. the closure's)
         # a device backend without mood: the state and rhs checks and the time step
         # limits of an evaluation are read back in one transfer (_device_tail), and the
         # next search radius's H_a statistics with them (self._h_local)

@@ -48,3 +48,8 @@ def test_bench_adaptive_with_ceiling_runs(tmp_path):
     assert [r["variant"] for r in got["variants"]] == ["adaptive-KD-lists",
                                                        "adaptive-KD-lists-mixed", "fixed-KD"]
     assert all(r["failed"] is None and r["of_ceiling"] > 0 for r in got["variants"])
+    # the adaptive closure's sub-stages lie within its density stage; fixed H has none
+    ms = [r["ms_per_step"] for r in got["variants"]]
+    for m in ms[:2]:
+        assert 0 < m["closure_first"] + m["closure_rest"] <= m["density"], m
+    assert "closure_first" not in ms[2]

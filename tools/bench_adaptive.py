@@ -32,7 +32,10 @@ VARIANTS = {
     "adaptive-KD-lists-mixed": {"scheme": "KD", "gpu_lists": "true", "gpu_dtype": "mixed"},
     "adaptive-DF-mixed": {"scheme": "DF", "gpu_lists": "false", "gpu_dtype": "mixed"},
 }
-STAGES = ("neighbours", "density", "rhs", "halos", "halos_rho", "eos", "dt")
+#: (closure_first, closure_rest: the adaptive GPU closure's first pass over all particles
+#: and its later passes over the pending ones, both within density)
+STAGES = ("neighbours", "density", "closure_first", "closure_rest", "rhs", "halos",
+          "halos_rho", "eos", "dt")
 
 
 def main(argv=None) -> int:

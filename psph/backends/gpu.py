@@ -50,6 +50,8 @@ tools/NOTES.md ("GPU backend").
 """
 from __future__ import annotations
 
+import contextlib
+
 import math
 from functools import lru_cache
 from pathlib import Path
@@ -398,6 +400,7 @@ class GPUBackend:
         self.rho_guard = (float(cfg.get("rho_guard", 0.0))
                           if self.adaptive and not kernel.name.endswith("O2") else 0.0)
         self.guard = None
+        self.timers = None  # the driver's Timers: sub-stages of the closure (closure_*)
         # the closure split into a first pass over all particles and the later passes
         # over the few still pending (gpu_split)
         self.split = bool(cfg.get("gpu_split", True)) if split is None else bool(split)
@@ -414,6 +417,10 @@ class GPUBackend:
         self.grid = None
 
     # -- helpers -------------------------------------------------------------------
+    def _timed(self, name):
+        """The driver's timer of sub-stage ``name`` (device time), or nothing."""
+        return self.timers(name) if self.timers is not None else contextlib.nullcontext()
+
     def _f(self, module, name):
         key = (module, name)
         if key not in self._fn:
@@ -749,20 +756,24 @@ class GPUBackend:
             st = [cp.empty(g.n, self.real) for _ in range(3)]
             pend = cp.empty(g.n, cp.int32)
             dummy_i = self._tail_dummies()[3]
-            self._launch("density", "density_adaptive", g.n, *args, np.int32(1), *st, pend,
-                         dummy_i, dummy_i)
-            scan = cp.cumsum(pend, dtype=cp.int32)
-            idx = cp.empty(g.n, cp.int32)
-            self._launch("density", "closure_pending", g.n, np.int64(g.n), pend, scan, idx)
-            del pend
-            self._launch("density", "density_adaptive", g.n, *args, np.int32(2), *st,
-                         dummy_i, idx, scan[g.n - 1:])
+            with self._timed("closure_first"):
+                self._launch("density", "density_adaptive", g.n, *args, np.int32(1), *st,
+                             pend, dummy_i, dummy_i)
+            with self._timed("closure_rest"):
+                scan = cp.cumsum(pend, dtype=cp.int32)
+                idx = cp.empty(g.n, cp.int32)
+                self._launch("density", "closure_pending", g.n, np.int64(g.n), pend, scan,
+                             idx)
+                del pend
+                self._launch("density", "density_adaptive", g.n, *args, np.int32(2), *st,
+                             dummy_i, idx, scan[g.n - 1:])
             del st, scan, idx
         else:
             dummy_r = cp.zeros(1, self.real)
             dummy_i = self._tail_dummies()[3]
-            self._launch("density", "density_adaptive", g.n, *args, np.int32(0), dummy_r,
-                         dummy_r, dummy_r, dummy_i, dummy_i, dummy_i)
+            with self._timed("closure_first"):  # (all of it, in one launch)
+                self._launch("density", "density_adaptive", g.n, *args, np.int32(0),
+                             dummy_r, dummy_r, dummy_r, dummy_i, dummy_i, dummy_i)
         self.guard = guard if self.rho_guard > 0.0 else None
         del Hs
         g.lists, g.lcount, g.K = lists, lcount, K
