@@ -153,6 +153,7 @@ class Simulation:
         self.guard_count = 0      # particle-evaluations with the density guard's base rho
         self.fluid_evals = 0
         self.h_capped = 0   # particle-evaluations whose H_a sat at the cap h_cap x mean H_a
+        self.h_widenings = 0  # evaluations redone with a doubled search radius (adaptive)
         self.h_limit = np.inf
         if backend in ("gpu", "auto"):
             self._pick_device()
@@ -345,6 +346,7 @@ class Simulation:
             last = widen == MAX_WIDEN
             if not self.device_checks and st is not None and self._closure_wider(st, width, last):
                 widen, width = widen + 1, min(2.0 * width, self.h_limit)
+                self.h_widenings += 1
                 ps.drop_halos()
                 continue
             with T("eos"):
@@ -376,6 +378,7 @@ class Simulation:
                     ps.H[:ps.n_owned] = h_before
                 continue
             widen, width = widen + 1, min(2.0 * width, self.h_limit)
+            self.h_widenings += 1
         if predict:
             self._h_rate(tau)
         self._exact_cells = False
@@ -1498,6 +1501,7 @@ class Simulation:
             "balance_log": self.balance_log,
             "neighbour_log": self.h_log,
             "h_capped": self.h_capped,
+            "h_widenings": self.h_widenings,
             "grid_redos": self.grid_redos,
             "retries": self.retries,
             "df_fallback_fraction": (self.comm.allreduce(self.fallback_count)

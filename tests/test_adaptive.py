@@ -408,3 +408,19 @@ def test_h_rate_follows_the_homologous_expansion(integrator):
     assert inner.sum() > 200 and want > 0.1, (inner.sum(), want)
     assert abs(got.mean() / want - 1) < 0.04, (got.mean(), want)
     assert np.abs(got / want - 1).max() < 0.06, (got.min(), got.max(), want)
+
+
+def test_widenings_are_counted():
+    """A closure whose root lies beyond h_grow x its start doubles the search radius
+    and repeats the evaluation (summary h_widenings): the sphere's first steps with
+    h_grow = 1.0001 (every H_a that grows more than 1e-4 in a step) widen, the same
+    run at h_grow 1.1 only at its set-up (from the scene's first guess of H_a), and
+    both give the same H_a within the closure's tolerance."""
+    out = {}
+    for g in (1.0001, 1.1):
+        sim = run("sphere", n_particles=2000, n_ngb=60, t_end=0.02, scheme="KD", h_grow=g)
+        out[g] = (sim.run(), sim.ps)
+    w = {g: o[0]["h_widenings"] for g, o in out.items()}
+    assert w[1.0001] > w[1.1] and w[1.1] <= 1, w
+    a, b = out[1.0001][1], out[1.1][1]
+    assert np.abs(a.H[: a.n_owned] / b.H[: b.n_owned] - 1).max() < 1e-4
