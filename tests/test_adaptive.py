@@ -424,3 +424,31 @@ def test_widenings_are_counted():
     assert w[1.0001] > w[1.1] and w[1.1] <= 1, w
     a, b = out[1.0001][1], out[1.1][1]
     assert np.abs(a.H[: a.n_owned] / b.H[: b.n_owned] - 1).max() < 1e-4
+
+
+def test_a_failed_evaluation_leaves_a_rate_in_hdot(tmp_path):
+    """During an evaluation ps.hdot holds the H_a before the prediction; a failure there
+    (here injected into the rhs of the third step, max_retries 0) leaves hdot = 0 (no
+    rate known) in snap_failed.h5, not those H_a, so a restart from it predicts
+    nothing wrong."""
+    from psph.driver import SimulationFailure
+    from psph.io.snapshot import read_snapshot
+    cls = get_scene("sphere")
+    cfg = resolve(cls, {}, {"progress": "false", "n_particles": "2000", "n_ngb": "60",
+                            "t_end": "0.05", "scheme": "KD", "max_retries": "0"})
+    sim = Simulation(cls(cfg), cfg, outdir=tmp_path)
+    calls, rhs = [], sim.backend.rhs
+
+    def failing(ps):
+        calls.append(sim.step_no)
+        if sim.step_no == 2:  # (the step's evaluation: its closure started predicted)
+            n = ps.n_owned
+            np.testing.assert_allclose(ps.hdot[:n], ps.H[:n], rtol=0.05)
+            raise SimulationFailure("injected")
+        return rhs(ps)
+
+    sim.backend.rhs = failing
+    with pytest.raises(SimulationFailure, match="injected"):
+        sim.run()
+    snap = read_snapshot(tmp_path / "snap_failed.h5")
+    assert (snap["hdot"] == 0.0).all() and snap["H"].min() > 0
