@@ -410,7 +410,6 @@ class GPUBackend:
         opts = nvrtc_options(fmad)
         if maxrreg is None:
             maxrreg = auto_maxrreg(cfg.get("gpu_maxrreg", "auto"), self.adaptive, self.dtype)
-        self.maxrreg = int(maxrreg)
         rhs_opts = opts + ((f"--maxrregcount={int(maxrreg)}",) if maxrreg else ())
         self._mod = {k: _module(src, rhs_opts if k == "rhs" else opts) for k, src in srcs.items()}
         self._fn = {}
