@@ -323,7 +323,7 @@ class Simulation:
         checks the kept e and forms the next grid's box terms with the evaluation's
         read. ``tau``: the time since the evaluation whose hdot the particles carry
         (adaptive mode: the closure starts from the H_a predicted for now)."""
-        ps, b, d, T = self.ps, self.backend, self.domain, self.timers
+        ps, d, T = self.ps, self.domain, self.timers
         if migrate:
             with T("migrate"):
                 d.migrate(ps)
@@ -337,50 +337,7 @@ class Simulation:
         if predict:
             self._predict_h(tau)
         try:
-            widen = 0
-            old = None
-            while True:
-                # (device path: a grid redone after its read starts from the same H_a)
-                h_before = (ps.H[:ps.n_owned].copy() if self.device_checks and self.adaptive
-                            else None)
-                st = self._closure(width, widen)
-                last = widen == MAX_WIDEN
-                if (not self.device_checks and st is not None
-                        and self._closure_wider(st, width, last)):
-                    widen, width = widen + 1, min(2.0 * width, self.h_limit)
-                    self.h_widenings += 1
-                    ps.drop_halos()
-                    continue
-                with T("eos"):
-                    b.eos(ps)
-                    b.av_switch_factor(ps)
-                if not self.device_checks:
-                    self._check_state()
-                with T("halos_rho"):
-                    d.update_halos(ps, self.halo_fields)
-                n = ps.n_owned
-                if old is None:  # dv, de before this evaluation (a redo keeps the first copy)
-                    old = (ps.dv[:n].copy(), ps.de[:n].copy())
-                with T("rhs"):
-                    diag = b.rhs(ps)
-                if not self.device_checks:
-                    self._check_rhs(diag)
-                    with T("dt"):
-                        self.dt_next = self._dt(diag)
-                    break
-                # device: the closure's counts come with the evaluation's one read; a closure
-                # that needs a wider search (rare after the first steps) redoes it from there
-                with T("dt"):
-                    again = self._device_tail(diag, st, width, last, old, kick, final)
-                if again is None:
-                    break
-                ps.drop_halos()
-                if again == "grid":  # the same closure on a grid built from read values
-                    if h_before is not None:
-                        ps.H[:ps.n_owned] = h_before
-                    continue
-                widen, width = widen + 1, min(2.0 * width, self.h_limit)
-                self.h_widenings += 1
+            old = self._stages(width, kick, final)
         except BaseException:
             if predict:  # (ps.hdot held the H_a before the prediction: no rate known)
                 ps.hdot[:ps.n_owned] = 0.0
@@ -389,6 +346,56 @@ class Simulation:
             self._h_rate(tau)
         self._exact_cells = False
         self._check_dt()
+        return old
+
+    def _stages(self, width, kick, final):
+        """The closure (widened as it needs), EOS, halos and rhs of one evaluation, and
+        its checks and time step; returns dv, de as they were before it."""
+        ps, b, d, T = self.ps, self.backend, self.domain, self.timers
+        widen = 0
+        old = None
+        while True:
+            # (device path: a grid redone after its read starts from the same H_a)
+            h_before = (ps.H[:ps.n_owned].copy() if self.device_checks and self.adaptive
+                        else None)
+            st = self._closure(width, widen)
+            last = widen == MAX_WIDEN
+            if (not self.device_checks and st is not None
+                    and self._closure_wider(st, width, last)):
+                widen, width = widen + 1, min(2.0 * width, self.h_limit)
+                self.h_widenings += 1
+                ps.drop_halos()
+                continue
+            with T("eos"):
+                b.eos(ps)
+                b.av_switch_factor(ps)
+            if not self.device_checks:
+                self._check_state()
+            with T("halos_rho"):
+                d.update_halos(ps, self.halo_fields)
+            n = ps.n_owned
+            if old is None:  # dv, de before this evaluation (a redo keeps the first copy)
+                old = (ps.dv[:n].copy(), ps.de[:n].copy())
+            with T("rhs"):
+                diag = b.rhs(ps)
+            if not self.device_checks:
+                self._check_rhs(diag)
+                with T("dt"):
+                    self.dt_next = self._dt(diag)
+                break
+            # device: the closure's counts come with the evaluation's one read; a closure
+            # that needs a wider search (rare after the first steps) redoes it from there
+            with T("dt"):
+                again = self._device_tail(diag, st, width, last, old, kick, final)
+            if again is None:
+                break
+            ps.drop_halos()
+            if again == "grid":  # the same closure on a grid built from read values
+                if h_before is not None:
+                    ps.H[:ps.n_owned] = h_before
+                continue
+            widen, width = widen + 1, min(2.0 * width, self.h_limit)
+            self.h_widenings += 1
         return old
 
     def _predict_h(self, tau) -> None:
