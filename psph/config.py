@@ -235,11 +235,6 @@ RUN_PARAMS = (
           "its first pass over every particle, then its later passes over the few still "
           "pending, compacted (false: one launch, whose warps wait for their slowest "
           "lane; the same results)", bool),
-    Param("gpu_thread_order", "morton", "GPU, 2D and 3D: the order in which the pair "
-          "kernels' threads take the particles: morton (cell by cell in the cells' Morton "
-          "order: a block's particles are close in space and share their neighbours in "
-          "the caches) or cells (the sorted order, rows of cells along x); the same "
-          "results", str, choices=("morton", "cells")),
     Param("gpu_maxrreg", "auto", "GPU: register cap of the rhs kernels (auto: 128 for "
           "adaptive H in float64, whose rhs spilled at 80, else 80; 0: the compiler's "
           "choice; a higher cap trades occupancy for fewer spills)", str,

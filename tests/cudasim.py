@@ -126,8 +126,7 @@ def _params(text: str):
 
 _FUNDAMENTAL = {"double", "float", "int", "long", "long long", "i64", "unsigned", "unsigned int",
                 "char", "signed char", "unsigned char", "short", "bool", "int2", "void",
-                "real", "preal", "uint8_t", "int8_t", "int32_t", "int64_t", "uint32_t",
-                "unsigned long long", "uint64_t"}
+                "real", "preal", "uint8_t", "int8_t", "int32_t", "int64_t", "uint32_t"}
 
 
 def _records(kernels) -> str:

@@ -626,59 +626,6 @@ def test_adaptive_split_equals_one_launch(dim, scheme):
     assert np.asarray(dev.density(ps)["iters"]).max() > 1
 
 
-def _morton_codes(cells, dim):
-    """Morton codes of integer cell coordinates (n, dim), bit by bit (the reference for
-    grid.cu's cell_morton)."""
-    code = np.zeros(len(cells), np.uint64)
-    for bit in range(21):
-        for a in range(dim):
-            code |= ((cells[:, a].astype(np.uint64) >> np.uint64(bit)) & np.uint64(1)) \
-                << np.uint64(dim * bit + a)
-    return code
-
-
-@needs_gpu
-@pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("scheme", SCHEMES)
-def test_morton_thread_order(dim, scheme):
-    """gpu_thread_order = morton: the pair kernels' threads take the sorted particles
-    cell by cell in the cells' Morton order (a permutation; each cell's particles in a
-    run; the runs' cells in ascending Morton code, recomputed here from the positions),
-    and every result is bit for bit that of the sorted order: fixed H (density, EOS,
-    rhs) and adaptive H with lists, bracket tops and the split closure (whose lists and
-    pending closures are kept by thread slot)."""
-    ps0, _, H = random_set(dim, 1100 + dim)
-    cfg = make_cfg(kernel="C4O4", scheme=scheme, H=H, av=True, ac=True, alpha=1.0,
-                   alpha_tc=0.5)
-    k = get_kernel("C4O4", dim)
-    runs = []
-    for morton in (True, False):
-        b, ps = gpu.GPUBackend(k, cfg, morton=morton), copy.deepcopy(ps0)
-        b.neighbours(ps)
-        b.density(ps)
-        b.eos(ps)
-        runs.append((ps, b.grid, b.rhs(ps)))
-    (pm, gm, dm), (pc, gc, dc) = runs
-    assert gc.perm is None
-    for f in ("rho", "p", "c", "dv", "de"):
-        assert np.array_equal(getattr(pm, f)[:pm.n_owned], getattr(pc, f)[:pc.n_owned]), f
-    for f in dc:
-        assert np.array_equal(np.asarray(dm[f]), np.asarray(dc[f])), f
-    perm = cupy.asnumpy(gm.perm)
-    assert np.array_equal(np.sort(perm), np.arange(gm.n)) and not np.array_equal(perm, np.arange(gm.n))
-    scell = cupy.asnumpy(gm.scell)[perm]
-    assert (np.diff(scell) != 0).sum() == len(np.unique(scell)) - 1  # one run per cell
-    x = np.asarray(ps0.x)[cupy.asnumpy(gm.order)[perm]]
-    cells = np.floor((x - np.asarray(gm.xmin)) / gm.cell).astype(np.int64)
-    assert (np.diff(_morton_codes(cells, dim).astype(np.float64)) >= 0).all()
-    for grow in (0.0, 1.7):
-        err = _run_both_adaptive(dim, "C6O4", scheme, seed=1120 + dim, grow=grow,
-                                 cpu_opts={"morton": False, "lists": True}, morton=True,
-                                 lists=True)
-        assert max(err.values()) == 0.0, (grow, err)
-    assert LAST_GRID["gpu"].perm is not None and LAST_GRID["gpu"].K > 0
-
-
 @needs_gpu
 @pytest.mark.parametrize("scheme", SCHEMES)
 def test_adaptive_three_cells_per_h(scheme):

@@ -103,8 +103,7 @@ def _c_list(coefs) -> str:
 
 
 def _prefix(dim, nsub=2, dtype=None, kernel=None, av=None, ac=None, compact=False,
-            cap=32, av_kernel="same", df_norm="S", adaptive=False, av_switch=False,
-            morton=True) -> str:
+            cap=32, av_kernel="same", df_norm="S", adaptive=False, av_switch=False) -> str:
     """The #define lines of one module: the grid needs DIM and NSUB only, density adds
     the float type and kernel, the rhs adds the AV and AC switches."""
     if dim not in (1, 2, 3):
@@ -126,7 +125,6 @@ def _prefix(dim, nsub=2, dtype=None, kernel=None, av=None, ac=None, compact=Fals
                   f"#define SHIFT_X {1 if dtype == 'float32' else 0}",
                   f"#define BLOCK {BLOCK}",
                   f"#define NB_COMPACT {1 if compact else 0}",
-                  f"#define PERM {1 if morton and dim > 1 else 0}",
                   f"#define NB_CAP {int(cap)}"]
     if kernel is not None:
         n, _sigma, qc, gc = kernel.packed()
@@ -187,14 +185,12 @@ def auto_maxrreg(value, adaptive, dtype) -> int:
 
 def build_sources(dim, kernel_name, scheme, av, ac, dtype="float64", nsub=2,
                   compact=False, av_kernel="same", df_norm="S", adaptive=False,
-                  av_switch=False, morton=True) -> dict:
+                  av_switch=False) -> dict:
     """The specialised CUDA sources ``{"grid", "density", "rhs", "step"}`` (strings) of one
     configuration. Needs neither CuPy nor a device. ``compact``: the neighbour walk
     with per-lane lists (see common.cuh); ``av_kernel``, ``df_norm``: the config keys;
     ``adaptive``: h_mode = adaptive; ``av_switch``: the per-particle AV switch (div v
-    and curl v in the density pass, Pi_ab times (s_a + s_b) / 2 in the rhs); ``morton``:
-    the pair kernels' threads take the particles in the cells' Morton order (PERM,
-    common.cuh; 2D and 3D; the same results)."""
+    and curl v in the density pass, Pi_ab times (s_a + s_b) / 2 in the rhs)."""
     from ..kernels import get_kernel
 
     if scheme not in ("KD", "DF"):
@@ -202,11 +198,11 @@ def build_sources(dim, kernel_name, scheme, av, ac, dtype="float64", nsub=2,
     kernel = get_kernel(kernel_name, dim)
     grid = _prefix(dim, nsub) + _read(SOURCE_FILES["grid"])
     density = (_prefix(dim, nsub, dtype, kernel, compact=compact, adaptive=adaptive,
-                       av_switch=av_switch, morton=morton)
+                       av_switch=av_switch)
                + _inline_common(_read(SOURCE_FILES["density"])))
     rhs = (_prefix(dim, nsub, dtype, kernel, bool(av), bool(ac), compact=compact,
                    av_kernel=av_kernel, df_norm=df_norm, adaptive=adaptive,
-                   av_switch=av_switch, morton=morton)
+                   av_switch=av_switch)
            + _inline_common(_read(SOURCE_FILES[scheme])))
     step = _prefix(dim, nsub) + _read(SOURCE_FILES["step"])
     return {"grid": grid, "density": density, "rhs": rhs, "step": step}
@@ -250,13 +246,13 @@ def _compile_cached(src, name, options):
 
 def compile_sources(dim, kernel_name, scheme, av, ac, dtype, arch="sm_90", nsub=2,
                     fmad=True, compact=False, av_kernel="same", df_norm="S",
-                    adaptive=False, av_switch=False, morton=True) -> dict:
+                    adaptive=False, av_switch=False) -> dict:
     """Build the specialised sources of one configuration and compile each with NVRTC
     for ``arch``, WITHOUT a device (CI proves the sources compile this way). Returns the
     sources as :func:`build_sources` does; raises :class:`NVRTCCompileError` with the
     NVRTC log on error. Identical sources are compiled once per process."""
     srcs = build_sources(dim, kernel_name, scheme, av, ac, dtype, nsub, compact, av_kernel,
-                         df_norm, adaptive, av_switch, morton)
+                         df_norm, adaptive, av_switch)
     opts = nvrtc_options(fmad) + (f"--gpu-architecture={arch}",)
     for name, src in srcs.items():
         _compile_cached(src, f"{name}.cu", opts)
@@ -285,11 +281,9 @@ class GPUGrid:
     corner ``xmin`` (float32 positions are stored relative to it)."""
 
     def __init__(self, backend, order, scell, ranges, xmin, n, n_owned, ncell=None,
-                 ncell_dev=None, outside=None, perm=None):
+                 ncell_dev=None, outside=None):
         self.backend = backend
         self.order, self.scell, self.ranges = order, scell, ranges
-        # the pair kernels' thread order (PERM): slot s works on sorted particle perm[s]
-        self.perm = perm
         self.xmin = xmin
         self.n, self.n_owned = n, n_owned
         self.lists, self.lcount, self.K = None, None, 0  # set by an adaptive density
@@ -350,17 +344,12 @@ class GPUBackend:
                particle, then its later passes over those still pending, compacted
                (default ``cfg.gpu_split``, True); False: one launch, whose warps wait
                for their slowest lane. The same results either way.
-    ``morton`` 2D / 3D: the pair kernels' threads take the sorted particles cell by cell
-               in the cells' Morton (Z-order) order, so that a block's particles are
-               close in space (default ``cfg.gpu_thread_order == "morton"``); False:
-               in sorted order (rows of cells along x). The same results either way.
     """
 
     name = "gpu"
 
     def __init__(self, kernel, cfg, dtype=None, nsub=None, fmad=True, compact=False,
-                 maxrreg=None, lists=None, list_mem=0.3, list_cap=None, split=None,
-                 morton=None):
+                 maxrreg=None, lists=None, list_mem=0.3, list_cap=None, split=None):
         import cupy
 
         self.cp = cupy
@@ -415,12 +404,9 @@ class GPUBackend:
         # the closure split into a first pass over all particles and the later passes
         # over the few still pending (gpu_split)
         self.split = bool(cfg.get("gpu_split", True)) if split is None else bool(split)
-        if morton is None:
-            morton = cfg.get("gpu_thread_order", "morton") == "morton"
-        self.morton = bool(morton) and d > 1
         srcs = build_sources(d, kernel.name, cfg.scheme, cfg.av, cfg.ac, self.dtype, self.nsub,
                              compact, cfg.get("av_kernel", "same"), cfg.get("df_norm", "S"),
-                             self.adaptive, self.av_switch, self.morton)
+                             self.adaptive, self.av_switch)
         opts = nvrtc_options(fmad)
         if maxrreg is None:
             maxrreg = auto_maxrreg(cfg.get("gpu_maxrreg", "auto"), self.adaptive, self.dtype)
@@ -650,34 +636,9 @@ class GPUBackend:
             ranges[ntab] = 0
         self._launch("grid", f"cell_ranges_{sfx}", ntab * self.nrows, np.int64(ntab), ukey,
                      cstart, *nc3, ranges)
-        perm = self._thread_order(n, ntab, ukey, cstart, scell, nc3, sfx) if self.morton else None
-        del ukey, cstart
         self.grid = GPUGrid(self, order, scell, ranges, xmin, n, n_owned, ncell, ncell_dev,
-                            outside, perm)
+                            outside)
         self.grid.cell = cell
-
-    def _thread_order(self, n, ntab, ukey, cstart, scell, nc3, sfx):
-        """The pair kernels' thread order (PERM): the sorted particles cell by cell, the
-        cells in the order of their Morton codes (a permutation of 0..n-1 as int32)."""
-        cp = self.cp
-        code = cp.empty(ntab, cp.uint64)
-        self._launch("grid", f"cell_morton_{sfx}", ntab, np.int64(ntab), ukey, nc3[0], nc3[1],
-                     code)
-        morder = cp.argsort(code)
-        del code
-        count = (cstart[1:ntab + 1] - cstart[:ntab]).astype(cp.int64)[morder]
-        first = cp.empty(ntab, cp.int64)
-        first[morder] = cp.cumsum(count) - count  # where each cell's run starts
-        del count, morder
-        perm = cp.arange(n, dtype=cp.int32)
-        self._launch("grid", "cell_perm", n, np.int64(n), np.int64(ntab), scell, cstart, first,
-                     perm)
-        return perm
-
-    def _perm(self):
-        """The grid's thread order, or a stand-in array where there is none (PERM 0)."""
-        g = self.grid
-        return g.perm if g.perm is not None else self._tail_dummies()[3]
 
     def _ncell_capacity(self, cell, n):
         """Cell tables' capacity from the last grid's count (None: none yet, read it):
@@ -768,8 +729,7 @@ class GPUBackend:
             grad = (none, cp.zeros(1), cp.zeros(1))
         if not self.adaptive:
             self._launch("density", "density", g.n, np.int64(g.n), np.int64(g.n_owned), g.order,
-                         kind, P, g.scell, g.ranges, self._perm(), self._r(self.H),
-                         self._r(self.normw), rho,
+                         kind, P, g.scell, g.ranges, self._r(self.H), self._r(self.normw), rho,
                          grad[0], self._r(self.normf), *grad[1:])
             self._write_back(ps, "rho", rho, g.n_owned)
             return None
@@ -784,7 +744,7 @@ class GPUBackend:
         lcount = cp.empty(g.n if K else 1, cp.int32)
         # (the kernel writes every owned flag where the guard is on)
         guard = cp.empty(n, cp.uint8) if self.rho_guard > 0.0 else self._tail_dummies()[1]
-        args = (np.int64(g.n), np.int64(n), g.order, kind, P, g.scell, g.ranges, self._perm(),
+        args = (np.int64(g.n), np.int64(n), g.order, kind, P, g.scell, g.ranges,
                 self._r(self.sigma), self._r(self.eta_d), self._r(cfg.h_tol),
                 np.int32(cfg.h_iter_max), self._r(self.h_search), self._r(self.grow), Hs,
                 lists, lcount, np.int32(K), H, rho, zeta, status, iters,
@@ -893,8 +853,7 @@ class GPUBackend:
             de = cp.empty(n)
         vsig = cp.empty(n)
         kind = self._dev(ps.kind, cp.uint8)
-        head = (np.int64(g.n), np.int64(n), g.order, kind, P, V, T, g.scell, g.ranges,
-                self._perm())
+        head = (np.int64(g.n), np.int64(n), g.order, kind, P, V, T, g.scell, g.ranges)
         av = (r(cfg.alpha), r(cfg.beta), r(cfg.eps), r(cfg.alpha_tc))
         # the walk's radius: H, or the search radius (>= every H_a) in adaptive mode
         Hw = r(self.h_search if self.adaptive else self.H)

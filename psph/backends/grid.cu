@@ -14,8 +14,6 @@
 //                 search in ukey: lo = searchsorted(skeys, first key, 'left'),
 //                 hi = searchsorted(skeys, last key, 'right'), as the numba _ranges
 //                 (one thread per cell and row).
-//   cell_morton, cell_perm   the thread order of the pair kernels (PERM, common.cuh):
-//                 the sorted particles cell by cell in the cells' Morton order.
 // The x-cells ix-NSUB..ix+NSUB of a row are consecutive keys, so one range per row.
 // Prefix (from psph.backends.gpu.build_sources): DIM, NSUB, NROWS.
 
@@ -195,82 +193,6 @@ extern "C" __global__ void cell_ranges_i64(i64 ncell, const i64* ukey, const int
                                            i64 nc0, i64 nc1, i64 nc2, int2* ranges)
 {
     cell_ranges_impl<i64>(ncell, ukey, cstart, nc0, nc1, nc2, ranges);
-}
-
-__device__ __forceinline__ unsigned long long morton_spread(unsigned long long v)
-{
-    // the bits of v spread to every DIM-th bit (DIM 3: 21 bits, DIM 2: 32 bits)
-    if (DIM == 3) {
-        v &= 0x1fffffULL;
-        v = (v | v << 32) & 0x1f00000000ffffULL;
-        v = (v | v << 16) & 0x1f0000ff0000ffULL;
-        v = (v | v << 8) & 0x100f00f00f00f00fULL;
-        v = (v | v << 4) & 0x10c30c30c30c30c3ULL;
-        v = (v | v << 2) & 0x1249249249249249ULL;
-    } else if (DIM == 2) {
-        v &= 0xffffffffULL;
-        v = (v | v << 16) & 0x0000ffff0000ffffULL;
-        v = (v | v << 8) & 0x00ff00ff00ff00ffULL;
-        v = (v | v << 4) & 0x0f0f0f0f0f0f0f0fULL;
-        v = (v | v << 2) & 0x3333333333333333ULL;
-        v = (v | v << 1) & 0x5555555555555555ULL;
-    }
-    return v;
-}
-
-template <typename K>
-__device__ __forceinline__ void cell_morton_impl(i64 ntab, const K* __restrict__ ukey,
-                                                 i64 nc0, i64 nc1,
-                                                 unsigned long long* __restrict__ code)
-{
-    // Morton (Z-order) code of each table row's cell (ix, iy, iz) (unused rows: that of
-    // their filler key; they hold no particle)
-    const i64 c = blockIdx.x * (i64)blockDim.x + threadIdx.x;
-    if (c >= ntab)
-        return;
-    i64 k = (i64)ukey[c];
-    const unsigned long long ix = (unsigned long long)(k % nc0);
-    k /= nc0;
-    unsigned long long m = morton_spread(ix);
-    if (DIM > 1) {
-        const unsigned long long iy = (unsigned long long)(k % nc1);
-        k /= nc1;
-        m |= morton_spread(iy) << 1;
-    }
-    if (DIM > 2)
-        m |= morton_spread((unsigned long long)k) << 2;
-    code[c] = m;
-}
-
-extern "C" __global__ void cell_morton_i32(i64 ntab, const int* ukey, i64 nc0, i64 nc1,
-                                           unsigned long long* code)
-{
-    cell_morton_impl<int>(ntab, ukey, nc0, nc1, code);
-}
-
-extern "C" __global__ void cell_morton_i64(i64 ntab, const i64* ukey, i64 nc0, i64 nc1,
-                                           unsigned long long* code)
-{
-    cell_morton_impl<i64>(ntab, ukey, nc0, nc1, code);
-}
-
-extern "C" __global__ void cell_perm(i64 n, i64 ntab, const int* __restrict__ scell,
-                                     const int* __restrict__ cstart,
-                                     const i64* __restrict__ first,
-                                     int* __restrict__ perm)
-{
-    // perm[first[c] + (t - cstart[c])] = t: the sorted particles cell by cell in the
-    // cells' Morton order (first[c]: where cell c's particles start in that order).
-    // A particle of the spare row (cell tables too small: the driver redoes the
-    // evaluation) keeps slot t; perm starts as the identity, so every slot stays in
-    // range.
-    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
-    if (t >= n)
-        return;
-    const int c = scell[t];
-    const i64 s = c < ntab ? first[c] + (t - cstart[c]) : t;
-    if (0 <= s && s < n)
-        perm[s] = (int)t;
 }
 
 #define BBOX_THREADS 256

@@ -29,18 +29,13 @@
 //     HIGH_ORDER      1: the kernel is O4/O6 (its base kernel CkO2 differs from it)
 //     KERNEL_NQB, KERNEL_QCB, KERNEL_NGB, KERNEL_GCB   Q and G of the base kernel CkO2
 //                     (defined when ADAPTIVE or AV_SWITCH)
-//     PERM            1: threads take the sorted particles in the order of the cells'
-//                     Morton (Z-order) codes (thread slot s works on sorted particle
-//                     perm[s]; psph/backends/grid.cu, cell_order), 0: slot s = particle s
 //     AV_SWITCH       1: per-particle AV switch (av_switch = balsara): the density pass
 //                     also forms div v and |curl v| with the base kernel's gradient, the
 //                     rhs multiplies Pi_ab by (s_a + s_b) / 2 (s: the sorted av_s)
 // and it inlines this file where a .cu file says #include "common.cuh".
 //
-// Neighbours: the particles are sorted by cell key (psph/backends/grid.cu). Thread
-// slot s (the launch index) works on sorted particle t = particle_of(s) (s itself, or
-// with PERM perm[s]: the threads of a block then cover a compact region of cells, not
-// a run along x, so their neighbours' records are shared in the caches); ``order[t]`` is its index in the ParticleSet, ``scell[t]``
+// Neighbours: the particles are sorted by cell key (psph/backends/grid.cu). Thread t
+// works on sorted particle t; ``order[t]`` is its index in the ParticleSet, ``scell[t]``
 // its occupied-cell number and ``ranges[scell[t] * NROWS + k]`` = (lo, hi) the k-th key
 // range of sorted neighbour candidates, in the same order as the numba backend's lo, hi.
 #pragma once
@@ -170,18 +165,6 @@ __device__ __forceinline__ preal conductivity_theta(preal alpha_tc, real pa, rea
     // Theta_ab = alpha_tc vsig (e_a - e_b) / rhobar, vsig = sqrt(|p_a - p_b| / rhobar);
     // the differences in real (double in mixed mode), the rest in preal
     return alpha_tc * psqrt(pabs(PR(pa - pb)) / rhobar) * PR(ea - eb) / rhobar;
-}
-
-// the sorted particle of thread slot s (n: none, for s >= n)
-__device__ __forceinline__ i64 particle_of(i64 s, i64 n, const int* __restrict__ perm)
-{
-    if (s >= n)
-        return n;
-#if PERM
-    return (i64)perm[s];
-#else
-    return s;
-#endif
 }
 
 // ---- the neighbour walk ----------------------------------------------------------------
@@ -345,40 +328,40 @@ __device__ __forceinline__ void for_each_neighbour(bool active, i64 t, const Vec
 // ---- per-particle neighbour lists (adaptive mode) -------------------------------------
 //
 // density_adaptive's first pass walks the grid's candidates and writes, for sorted
-// particle t of thread slot s, every candidate j with r < max(top_t, top_j) (top = the
-// closure's bracket top, the largest support radius a particle can take this
-// evaluation) to lists[k * n + s], k = 0, 1, ... in candidate order, and their number to
-// lcount[s] (-1: no list; by slot, so that a warp's entries k are contiguous). Later closure passes and the rhs walk the list instead of the
+// particle t, every candidate j with r < max(top_t, top_j) (top = the closure's bracket
+// top, the largest support radius a particle can take this evaluation) to
+// lists[k * n + t], k = 0, 1, ... in candidate order, and their number to lcount[t]
+// (-1: no list). Later closure passes and the rhs walk the list instead of the
 // candidates: the same pairs in the same order, so the same sums, for a fraction of
 // the candidates. A list longer than its capacity K is not used (lcount > K): that
 // particle walks the candidates as before.
 template <bool SELF, typename Body>
-__device__ __forceinline__ void for_each_listed(bool active, i64 t, i64 s, const Vec4& pa,
+__device__ __forceinline__ void for_each_listed(bool active, i64 t, const Vec4& pa,
                                                 const Vec4* __restrict__ P,
                                                 const int* __restrict__ lists, int cnt,
                                                 i64 n, preal H2, Body body)
 {
     if (!active)
         return;
-    const int* l = lists + s;
+    const int* l = lists + t;
     for (int k = 0; k < cnt; ++k)
         visit<SELF>(l[(i64)k * n], t, pa, P, H2, body);
 }
 
-// The walk of sorted particle t (thread slot s): its list where it has a complete one
-// (0 <= lcount[s] <= K), else the grid's candidates. (The lists need NB_COMPACT = 0: the compact walk
+// The walk of sorted particle t: its list where it has a complete one (0 <= lcount[t]
+// <= K), else the grid's candidates. (The lists need NB_COMPACT = 0: the compact walk
 // votes across the warp.)
 template <bool SELF, typename Body>
-__device__ __forceinline__ void for_each_pair(bool active, i64 t, i64 s, const Vec4& pa,
+__device__ __forceinline__ void for_each_pair(bool active, i64 t, const Vec4& pa,
                                               const Vec4* __restrict__ P,
                                               const int2* __restrict__ rr,
                                               const int* __restrict__ lists,
                                               const int* __restrict__ lcount, int K, i64 n,
                                               preal H2, Body body)
 {
-    const int cnt = (active && K > 0) ? lcount[s] : -1;
+    const int cnt = (active && K > 0) ? lcount[t] : -1;
     if (cnt >= 0 && cnt <= K)
-        for_each_listed<SELF>(active, t, s, pa, P, lists, cnt, n, H2, body);
+        for_each_listed<SELF>(active, t, pa, P, lists, cnt, n, H2, body);
     else
         for_each_neighbour<SELF>(active, t, pa, P, rr, H2, body);
 }

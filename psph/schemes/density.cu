@@ -6,8 +6,7 @@
 extern "C" __global__ void density(i64 n, i64 n_owned, const i64* __restrict__ order,
                                    const unsigned char* __restrict__ kind,
                                    const Vec4* __restrict__ P, const int* __restrict__ scell,
-                                   const int2* __restrict__ ranges,
-                                   const int* __restrict__ perm, real H, real norm,
+                                   const int2* __restrict__ ranges, real H, real norm,
                                    double* __restrict__ rho, const Vec4* __restrict__ V,
                                    real normf, double* __restrict__ div,
                                    double* __restrict__ curl)
@@ -19,7 +18,7 @@ extern "C" __global__ void density(i64 n, i64 n_owned, const i64* __restrict__ o
     // (``normf`` = sigma / H^(d+2); V: sorted velocities), FROZEN: 0 (psph.schemes.
     // common.density).
     // No early return: every lane of a warp takes part in the neighbour walk.
-    const i64 t = particle_of(blockIdx.x * (i64)blockDim.x + threadIdx.x, n, perm);
+    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
     const bool active = i < n_owned && kind[i] != FROZEN;
     const preal H2 = PR(H * H);
@@ -144,8 +143,7 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
                                             const unsigned char* __restrict__ kind,
                                             const Vec4* __restrict__ P,
                                             const int* __restrict__ scell,
-                                            const int2* __restrict__ ranges,
-                                            const int* __restrict__ perm, real sigma,
+                                            const int2* __restrict__ ranges, real sigma,
                                             real eta_d, real tol, int max_iter, real h_search,
                                             real grow, const real* __restrict__ Hs,
                                             int* __restrict__ lists, int* __restrict__ lcount,
@@ -176,18 +174,16 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     // guard_frac > 0 (HIGH_ORDER, config rho_guard): where the run's kernel's density is
     // below guard_frac times the base kernel's, rho_a and zeta_a are the base kernel's
     // and guard[i] = 1 (else 0; guard is written only with guard_frac > 0).
-    // stage 0: the whole closure, thread slot s = u on sorted particle t = particle_of(s)
-    // (common.cuh). stage 1: its first pass only; a particle that needs more passes
-    // keeps its trial h and bracket in st_h, st_lo, st_hi (by slot; st_hi < 0: no sign
-    // change seen yet) with pend[s] = 1 (else 0) and writes nothing else but lcount.
-    // stage 2: the later passes of the pending particles only, thread u on the u-th
-    // pending slot s = idx[u] (their number *n_pend):
+    // stage 0: the whole closure, thread t = sorted particle t. stage 1: its first pass
+    // only; a particle that needs more passes keeps its trial h and bracket in st_h,
+    // st_lo, st_hi (sorted index; st_hi < 0: no sign change seen yet) with pend[t] = 1
+    // (else 0) and writes nothing else but lcount. stage 2: the later passes of the
+    // pending particles only, thread u = the u-th of them (idx, their number *n_pend):
     // warps of the few particles that are not done after one pass (the same per-particle
     // arithmetic as stage 0, so the same results).
     // Every lane of a warp stays in the loop until all of its lanes are done.
     const i64 u = blockIdx.x * (i64)blockDim.x + threadIdx.x;
-    const i64 s = stage == 2 ? (u < *n_pend ? (i64)idx[u] : n) : u;  // thread slot
-    const i64 t = particle_of(s, n, perm);
+    const i64 t = stage == 2 ? (u < *n_pend ? (i64)idx[u] : n) : u;
     const i64 i = t < n ? order[t] : n_owned;
     const bool owned = i < n_owned;
     const bool active = owned && kind[i] != FROZEN;
@@ -213,13 +209,13 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
     if (stage == 2) {  // resume a pending closure after its first pass
         it0 = 1;
         if (active) {
-            h = st_h[s];
-            b_lo = st_lo[s];
-            b_hi = st_hi[s];
+            h = st_h[t];
+            b_lo = st_lo[t];
+            b_hi = st_hi[t];
             hi_seen = b_hi > R(0.0);
             b_hi = pabs(b_hi);
             it_count = 1;
-            cnt = K > 0 ? lcount[s] : -1;
+            cnt = K > 0 ? lcount[t] : -1;
         }
     }
     for (int it = it0; it < it_end; ++it) {
@@ -283,14 +279,14 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
                     const preal tm = top_p > tb ? top_p : tb;
                     if (r2 < tm * tm) {
                         if (cnt < K)
-                            lists[(i64)cnt * n + s] = j;
+                            lists[(i64)cnt * n + t] = j;
                         ++cnt;
                     }
                     if (r2 < h2)
                         sums(j, b, dx0, dx1, dx2, r2);
                 });
         } else if (cnt >= 0 && cnt <= K) {
-            for_each_listed<true>(go, t, s, a, P, lists, cnt, n, h2, sums);
+            for_each_listed<true>(go, t, a, P, lists, cnt, n, h2, sums);
         } else {
             for_each_neighbour<true>(go, t, a, P, rr, h2, sums);
         }
@@ -345,16 +341,16 @@ extern "C" __global__ void density_adaptive(i64 n, i64 n_owned, const i64* __res
         }
         h = hn;
     }
-    if (stage != 2 && K > 0 && s < n)
-        lcount[s] = cnt;
-    if (stage == 1 && s < n) {
+    if (stage != 2 && K > 0 && t < n)
+        lcount[t] = cnt;
+    if (stage == 1 && t < n) {
         // still going after the first pass (with passes left): suspend, for stage 2
         const bool later = go && max_iter > 1;
-        pend[s] = later ? 1 : 0;
+        pend[t] = later ? 1 : 0;
         if (later) {
-            st_h[s] = h;
-            st_lo[s] = b_lo;
-            st_hi[s] = hi_seen ? b_hi : -b_hi;
+            st_h[t] = h;
+            st_lo[t] = b_lo;
+            st_hi[t] = hi_seen ? b_hi : -b_hi;
             return;
         }
     }
@@ -403,10 +399,10 @@ extern "C" __global__ void closure_pending(i64 n, const int* __restrict__ pend,
                                           const int* __restrict__ scan,
                                           int* __restrict__ idx)
 {
-    // the pending closures' thread slots in ascending order: idx[scan[s] - 1] = s
-    // where pend[s] = 1 (scan: the inclusive scan of pend)
-    const i64 s = blockIdx.x * (i64)blockDim.x + threadIdx.x;
-    if (s < n && pend[s])
-        idx[scan[s] - 1] = (int)s;
+    // the pending closures' sorted indices in ascending order: idx[scan[t] - 1] = t
+    // where pend[t] = 1 (scan: the inclusive scan of pend)
+    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
+    if (t < n && pend[t])
+        idx[scan[t] - 1] = (int)t;
 }
 #endif

@@ -21,16 +21,14 @@
 // (s_a + s_b) / 2 (as KD), AS = the sorted switch factors av_s.
 // use_guard (adaptive): guard[i] = the density guard's flag of owned particle i
 // (density_adaptive): a flagged particle falls back, with the base kernel's gradient.
-// Thread slot s: sorted particle t = particle_of(s) (see common.cuh); results go to
-// ParticleSet index order[t].
+// Thread t: sorted particle t (see common.cuh); results go to ParticleSet index order[t].
 #include "common.cuh"
 
 extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ order,
                                   const unsigned char* __restrict__ kind,
                                   const Vec4* __restrict__ P, const Vec4* __restrict__ V,
                                   const Vec4* __restrict__ T, const int* __restrict__ scell,
-                                  const int2* __restrict__ ranges,
-                                  const int* __restrict__ perm, real H, real normw,
+                                  const int2* __restrict__ ranges, real H, real normw,
                                   real normf, real w0, real alpha, real beta, real eps,
                                   real alpha_tc, real eps_df, real s_floor,
                                   const Vec4* __restrict__ HZ, real sigma, real kd_jump,
@@ -47,8 +45,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     // density_adaptive where complete (K > 0, see common.cuh). No early return: every
     // lane of a warp takes part in the neighbour walk (the fallback's second walk:
     // only the lanes that fall back).
-    const i64 s = blockIdx.x * (i64)blockDim.x + threadIdx.x;  // thread slot
-    const i64 t = particle_of(s, n, perm);
+    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
     const bool owned = i < n_owned;
     const bool active = owned && kind[i] != FROZEN;
@@ -95,7 +92,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     const preal sw_a = active ? PR(AS[t]) : PR(0.0);   // switch factor s_a
 #endif
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
-    for_each_pair<false>(active, t, s, pa, P, rr, lists, lcount, K, n, H2,
+    for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
         [&](int j, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
 #if ADAPTIVE
             const Vec4 hzb = HZ[j];
@@ -164,7 +161,7 @@ extern "C" __global__ void rhs_df(i64 n, i64 n_owned, const i64* __restrict__ or
     real k1 = R(0.0);
     real k2 = R(0.0);
     real kwork = R(0.0); // sum m_b v_ab . grad W
-    for_each_pair<false>(active && fall, t, s, pa, P, rr, lists, lcount, K, n, H2,
+    for_each_pair<false>(active && fall, t, pa, P, rr, lists, lcount, K, n, H2,
         [&](int j, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
 #if ADAPTIVE
             const Vec4 hzb = HZ[j];

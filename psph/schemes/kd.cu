@@ -11,8 +11,7 @@
 // pairs r < max(H_a, H_b) (the walk's radius H is the search radius), the force with
 // the grad-h gradients G_a(ab) = grad W_ab(H_a) + zeta_a grad W~_ab(H_a), AV and AC with
 // the mean gradient and Hbar = (H_a + H_b) / 2.
-// Thread slot s: sorted particle t = particle_of(s) (see common.cuh); results go to
-// ParticleSet index order[t].
+// Thread t: sorted particle t (see common.cuh); results go to ParticleSet index order[t].
 // The velocity and thermodynamic records of b are read only for pairs inside H (the
 // order of the vr sum is the numba loop's, it is only formed later).
 #include "common.cuh"
@@ -21,8 +20,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
                                   const unsigned char* __restrict__ kind,
                                   const Vec4* __restrict__ P, const Vec4* __restrict__ V,
                                   const Vec4* __restrict__ T, const int* __restrict__ scell,
-                                  const int2* __restrict__ ranges,
-                                  const int* __restrict__ perm, real H, real normf,
+                                  const int2* __restrict__ ranges, real H, real normf,
                                   real alpha, real beta, real eps, real alpha_tc,
                                   const Vec4* __restrict__ HZ, real sigma,
                                   const int* __restrict__ lists,
@@ -37,8 +35,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     // (s_a + s_b) / 2, AS = the sorted switch factors av_s. Adaptive: the neighbour
     // lists of density_adaptive where complete (K > 0, see common.cuh). No early
     // return: every lane of a warp takes part in the neighbour walk.
-    const i64 s = blockIdx.x * (i64)blockDim.x + threadIdx.x;  // thread slot
-    const i64 t = particle_of(s, n, perm);
+    const i64 t = blockIdx.x * (i64)blockDim.x + threadIdx.x;
     const i64 i = t < n ? order[t] : n_owned;
     const bool owned = i < n_owned;
     const bool active = owned && kind[i] != FROZEN;
@@ -68,7 +65,7 @@ extern "C" __global__ void rhs_kd(i64 n, i64 n_owned, const i64* __restrict__ or
     const Support sa = support_of(hza);
 #endif
     const int2* rr = ranges + (active ? (i64)scell[t] * NROWS : 0);
-    for_each_pair<false>(active, t, s, pa, P, rr, lists, lcount, K, n, H2,
+    for_each_pair<false>(active, t, pa, P, rr, lists, lcount, K, n, H2,
         [&](int j, const Vec4& pb, preal dx0, preal dx1, preal dx2, preal r2) {
 #if ADAPTIVE
             const Vec4 hzb = HZ[j];
