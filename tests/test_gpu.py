@@ -77,6 +77,10 @@ def _report():
 
 # -- (a) NVRTC, no device needed ----------------------------------------------------------
 def _need_nvrtc():
+    if os.environ.get("PSPH_CUDA_SIM", "") not in ("", "0"):
+        # (they need no device, real or simulated: scripts/test.sh's serial tier runs
+        # them with the real CuPy and NVRTC; the device runs them in tools/gpu_check.sh)
+        pytest.skip("NVRTC compile checks: run by the serial tier, not again on the simulation")
     try:
         return gpu.nvrtc_version()
     except Exception as exc:  # CuPy without libnvrtc raises on first use
