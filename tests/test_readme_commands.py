@@ -1,10 +1,9 @@
 """The README's shell commands run as written, on a temporary copy of the repository.
 
 Every line of every ```bash block of README.md and docs/API.md, in order, runs through
-``bash -c`` in one temporary copy (tracked files plus numba's compiled functions, from
-__pycache__ or NUMBA_CACHE_DIR, with .venv a link to this checkout's), so a command may
-use what an earlier one wrote (the restart of out/sod/snap_0001.h5). Each must exit 0.
-The ```python blocks of docs/API.md run too.
+``bash -c`` in one temporary copy (tracked files plus numba's __pycache__, with .venv a
+link to this checkout's), so a command may use what an earlier one wrote (the restart
+of out/sod/snap_0001.h5). Each must exit 0. The ```python blocks of docs/API.md run too.
 
 The rules, and nothing else is changed:
 
@@ -23,7 +22,6 @@ The rules, and nothing else is changed:
 
 Budget: under 3 minutes on 2 cores (each command also has a timeout).
 """
-import hashlib
 import os
 import re
 import shutil
@@ -136,31 +134,7 @@ def _copy_repo(dst: Path) -> None:
         target = dst / cache.relative_to(ROOT)
         if not target.exists():
             shutil.copytree(cache, target)
-    _copy_numba_cache(dst)
     (dst / ".venv").symlink_to(ROOT / ".venv")
-
-
-def _copy_numba_cache(dst: Path) -> None:
-    """With NUMBA_CACHE_DIR set (scripts/test.sh sets it), numba keeps this checkout's
-    compiled functions there under <dir>_<sha1 of the source directory> (numba's
-    get_suitable_cache_subpath), which the copy's other path would miss (a full
-    recompile, ~80 s): copy them into the copy's __pycache__ directories, where numba
-    looks when NUMBA_CACHE_DIR is unset (the commands run without it). Their index
-    checks each source file's modification time and size, which copy2 kept; where
-    anything differs numba compiles, as it would anyway."""
-    cache_dir = os.environ.get("NUMBA_CACHE_DIR")
-    if not cache_dir:
-        return
-    for src_dir in {p.parent for p in (ROOT / "psph").rglob("*.py")}:
-        sub = os.path.abspath(src_dir)
-        saved = Path(cache_dir) / f"{os.path.basename(sub)}_{hashlib.sha1(sub.encode()).hexdigest()}"
-        if not saved.is_dir():
-            continue
-        target = dst / src_dir.relative_to(ROOT) / "__pycache__"
-        target.mkdir(parents=True, exist_ok=True)
-        for f in saved.iterdir():
-            if f.suffix in (".nbi", ".nbc"):
-                shutil.copy2(f, target / f.name)
 
 
 @pytest.mark.skipif(not (ROOT / ".venv" / "bin" / "python").exists(),
@@ -171,8 +145,7 @@ def test_readme_commands_run_as_written(tmp_path):
     _copy_repo(work)
     have_mpi = shutil.which("mpirun") is not None
     env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("OMPI_COMM_WORLD", "PMI", "PMIX", "SLURM_"))
-           and k != "NUMBA_CACHE_DIR"}  # (the copy's __pycache__ holds its cache)
+           if not k.startswith(("OMPI_COMM_WORLD", "PMI", "PMIX", "SLURM_"))}
     env.update(NUMBA_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
                OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMPI_MCA_rmaps_base_oversubscribe="1",
                PYTHONPATH=str(work))
